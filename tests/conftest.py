@@ -1,0 +1,48 @@
+"""Shared fixtures: ``synthetic_dataset``, a tiny hand-made dataset (tests/synthetic.py), and
+``smoke_dataset``, the real smoke preset built by the real builder."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from synthetic import write_synthetic_dataset  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory) -> Path:
+    """Path of the synthetic dataset (6 grid scenes: 2 train, 2 val, 2 test; C=8, 2x2 maps)."""
+    return write_synthetic_dataset(tmp_path_factory.mktemp("synthetic") / "synthetic.h5")
+
+
+@pytest.fixture(scope="session")
+def synthetic(synthetic_dataset):
+    """The synthetic dataset loaded in memory (all splits)."""
+    from toolkit.offline.dataset import open_dataset
+
+    return open_dataset(synthetic_dataset)
+
+
+@pytest.fixture(scope="session")
+def smoke_dataset(tmp_path_factory) -> Path:
+    """The real ``smoke`` preset, built once per test session (about a minute on 2 cores)."""
+    from toolkit.offline.build import build_dataset
+    from toolkit.offline.presets import load_preset
+
+    out = tmp_path_factory.mktemp("smoke") / "smoke.h5"
+    build_dataset(load_preset("smoke"), out, workers=2, progress=False)
+    return out
+
+
+# Datasets every split-level correctness test (e.g. the expert scoring 1/1) must pass on.
+EVAL_DATASET_FIXTURES = ["synthetic_dataset", "smoke_dataset"]
+
+
+@pytest.fixture(params=EVAL_DATASET_FIXTURES)
+def eval_dataset(request) -> Path:
+    """Each dataset file that evaluation tests run on (parametrized over EVAL_DATASET_FIXTURES)."""
+    return request.getfixturevalue(request.param)

@@ -1,0 +1,229 @@
+"""The dataset builder: transitions, distances, goals, resume, shards and validation."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import h5py
+import numpy as np
+import pytest
+
+from toolkit.cli import main
+from toolkit.constants import (
+    GRID_SIZE,
+    LOOK_DOWN,
+    LOOK_UP,
+    MIN_TARGET_PIXEL_FRACTION,
+    MOVE_AHEAD,
+    MOVE_DELTAS,
+    ROTATE_LEFT,
+    ROTATE_RIGHT,
+    SUCCESS_DISTANCE,
+)
+from toolkit.offline import build as build_mod
+from toolkit.offline.build import build_dataset
+from toolkit.offline.dataset import open_dataset
+from toolkit.offline.graph import bfs_distances
+from toolkit.offline.inspect import inspect_file
+from toolkit.offline.presets import BuildConfig
+
+TINY = BuildConfig(preset="tiny", train_scenes=1, val_scenes=1, test_scenes=0, image_size=48,
+                   size_scale=0.5, episodes_per_scene=6, room_types=("kitchen", "bathroom"))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny") / "tiny.h5"
+    build_dataset(TINY, out, workers=1, progress=False)
+    return out
+
+
+def scene_content(path) -> dict:
+    """Every dataset and attribute of every scene, for content comparison."""
+    content = {}
+    with h5py.File(path, "r") as fh:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                content[name] = obj[()]
+        fh["scenes"].visititems(visit)
+        for sid, g in fh["scenes"].items():
+            content[f"{sid}@attrs"] = {k: str(v) for k, v in g.attrs.items()}
+    return content
+
+
+def assert_same_content(a, b):
+    ca, cb = scene_content(a), scene_content(b)
+    assert ca.keys() == cb.keys()
+    for key in ca:
+        if isinstance(ca[key], np.ndarray):
+            np.testing.assert_array_equal(ca[key], cb[key], err_msg=key)
+        else:
+            assert ca[key] == cb[key], key
+
+
+def test_file_is_valid_and_self_describing(tiny):
+    info = inspect_file(tiny)
+    assert info["valid"], info["problems"]
+    assert info["scenes"] == 4 and info["splits"] == {"train": 2, "val": 2, "test": 0}
+    with h5py.File(tiny, "r") as fh:
+        assert fh.attrs["format"] == "crgnav-offline"
+        assert json.loads(fh.attrs["backbone"])["weights"] == "random"
+        assert json.loads(fh.attrs["build_config"])["image_size"] == 48
+
+
+def test_rotate_left_then_right_returns(tiny):
+    ds = open_dataset(tiny, load_observations=False)
+    s = np.arange(ds.num_states)
+    t = ds.transitions
+    np.testing.assert_array_equal(t[t[s, ROTATE_LEFT], ROTATE_RIGHT], s)
+    np.testing.assert_array_equal(t[t[s, ROTATE_RIGHT], ROTATE_LEFT], s)
+    np.testing.assert_array_equal(ds.states[t[s, ROTATE_LEFT], 2], (ds.states[s, 2] - 45) % 360)
+    up, down = ds.states[t[s, LOOK_UP]], ds.states[t[s, LOOK_DOWN]]
+    assert (up[:, 3] == 0).all() and (down[:, 3] == 30).all()
+    np.testing.assert_array_equal(up[:, :3], ds.states[:, :3])
+
+
+def test_move_ahead_moves_exactly_one_grid_step(tiny):
+    ds = open_dataset(tiny, load_observations=False)
+    for scene in range(len(ds.scenes)):
+        info = ds.scenes[scene]
+        st = ds.states[info.offset : info.stop]
+        free = {(round(x / GRID_SIZE), round(z / GRID_SIZE)) for x, z in st[:, :2]}
+        nxt = ds.transitions[info.offset : info.stop, MOVE_AHEAD] - info.offset
+        for i, (x, z, r, h) in enumerate(st):
+            dx, dz = MOVE_DELTAS[int(r)]
+            cell = (round(x / GRID_SIZE) + dx, round(z / GRID_SIZE) + dz)
+            j = nxt[i]
+            if j == i:
+                corner = dx and dz and ((cell[0], round(z / GRID_SIZE)) not in free
+                                        and (round(x / GRID_SIZE), cell[1]) not in free)
+                assert cell not in free or corner
+            else:
+                np.testing.assert_allclose(st[j, :2] - st[i, :2], (dx * GRID_SIZE, dz * GRID_SIZE), atol=1e-5)
+                assert tuple(st[j, 2:]) == (r, h)
+
+
+def test_distance_equals_bfs_and_goals_are_distance_one(tiny):
+    ds = open_dataset(tiny, load_observations=False)
+    for info in ds.scenes:
+        tr = ds.transitions[info.offset : info.stop] - info.offset
+        goal = ds.goal[info.offset : info.stop]
+        np.testing.assert_array_equal(ds.distance[info.offset : info.stop], bfs_distances(tr, goal))
+        assert goal.any(axis=0).sum() >= 1
+
+
+def test_goal_states_really_see_the_target(tiny):
+    from toolkit.scenes import SceneSpec, SceneWorld
+
+    ds = open_dataset(tiny, load_observations=False)
+    rng = np.random.default_rng(0)
+    size = int(ds.attrs["image_size"])
+    for info in ds.scenes[:2]:
+        spec = SceneSpec.from_json(info.spec)
+        goal = ds.goal[info.offset : info.stop]
+        pairs = np.argwhere(goal)
+        with SceneWorld(spec, size) as world:
+            for s, c in pairs[rng.choice(len(pairs), size=min(5, len(pairs)), replace=False)]:
+                x, z, r, h = ds.states[info.offset + s]
+                frame = world.render(float(x), float(z), int(r), int(h))
+                mask = frame.category == c
+                assert mask.sum() >= MIN_TARGET_PIXEL_FRACTION * size * size
+                assert frame.distance[mask].min() <= SUCCESS_DISTANCE
+
+
+def test_interrupted_build_resumes_to_same_content(tiny, tmp_path, monkeypatch):
+    out = tmp_path / "resumed.h5"
+    real = build_mod.build_scene
+    calls = {"n": 0}
+
+    def flaky(task, cfg, parts_dir):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(task, cfg, parts_dir)
+
+    monkeypatch.setattr(build_mod, "build_scene", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        build_dataset(TINY, out, workers=1, progress=False)
+    assert inspect_file(out)["scenes"] == 2  # a valid file of the finished scenes
+    monkeypatch.setattr(build_mod, "build_scene", real)
+    summary = build_dataset(TINY, out, workers=1, progress=False)
+    assert summary["built_now"] == 2
+    assert_same_content(tiny, out)
+    assert not out.with_name(out.name + ".parts").exists()
+
+
+def test_shards_merge_to_the_full_build(tiny, tmp_path):
+    a, b, merged = tmp_path / "a.h5", tmp_path / "b.h5", tmp_path / "all.h5"
+    build_dataset(TINY, a, shard=(1, 2), progress=False)
+    build_dataset(TINY, b, shard=(2, 2), progress=False)
+    assert main(["merge", str(a), str(b), "--out", str(merged)]) == 0
+    assert_same_content(tiny, merged)
+    other = tmp_path / "other.h5"
+    build_dataset(replace(TINY, seed=1, room_types=("bathroom",), val_scenes=0), other, progress=False)
+    assert main(["merge", str(a), str(other), "--out", str(tmp_path / "bad.h5")]) == 2
+
+
+def test_rebuild_with_other_config_needs_force(tiny, tmp_path, capsys):
+    out = tmp_path / "x.h5"
+    cfg = replace(TINY, room_types=("bathroom",), val_scenes=0)
+    build_dataset(cfg, out, progress=False)
+    with pytest.raises(Exception, match="different config"):
+        build_dataset(replace(cfg, seed=3), out, progress=False)
+    assert build_dataset(replace(cfg, seed=3), out, force=True, progress=False)["built_now"] == 1
+
+
+def _run_cli(argv, capsys):
+    code = main(argv)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_inspect_rejects_bad_files(tiny, tmp_path, capsys):
+    code, out, _ = _run_cli(["inspect", str(tiny), "--json"], capsys)
+    info = json.loads(out)
+    assert code == 0 and info["valid"] and info["scenes"] == 4 and info["problems"] == []
+    assert {"schema_version", "states", "splits", "room_types"} <= info.keys()
+
+    truncated = tmp_path / "truncated.h5"
+    truncated.write_bytes(tiny.read_bytes()[: tiny.stat().st_size // 2])
+    text = tmp_path / "notes.h5"
+    text.write_text("not hdf5")
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as fh:
+        fh["x"] = np.arange(3)
+    future = tmp_path / "future.h5"
+    future.write_bytes(tiny.read_bytes())
+    with h5py.File(future, "a") as fh:
+        fh.attrs["schema_version"] = 99
+    for bad in (truncated, text, foreign, future, tmp_path / "missing.h5"):
+        code, _, err = _run_cli(["inspect", str(bad)], capsys)
+        assert code == 2, bad
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+    corrupt = tmp_path / "corrupt.h5"
+    corrupt.write_bytes(tiny.read_bytes())
+    with h5py.File(corrupt, "a") as fh:
+        sid = sorted(fh["scenes"])[0]
+        d = fh["scenes"][sid]["distance"]
+        d[0, :] = 7
+    code, out, _ = _run_cli(["inspect", str(corrupt), "--json"], capsys)
+    info = json.loads(out)
+    assert code == 1 and not info["valid"] and any("BFS" in p or "distance" in p for p in info["problems"])
+
+
+@pytest.mark.parametrize("argv", [
+    ["build-dataset", "--preset", "nope"],
+    ["build-dataset", "--shard", "3/2"],
+    ["build-dataset", "--shard", "x"],
+    ["build-dataset", "--seed", "-1"],
+    ["build-dataset", "--image-size", "4"],
+    ["build-dataset", "--backbone", "/no/such/weights.pt"],
+    ["build-dataset", "--noise", "a,b"],
+])
+def test_build_bad_input_is_one_line(argv, tmp_path, capsys):
+    code, _, err = _run_cli([*argv, "--out", str(tmp_path / "o.h5")], capsys)
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "o.h5").exists()

@@ -1,0 +1,250 @@
+"""Contract tests of toolkit.models: shapes for every switch, masking, gradients, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import pytest
+import torch
+
+from toolkit.constants import NUM_ACTIONS
+from toolkit.errors import CrgnavError
+from toolkit.models import ModelConfig, Observations, build_model
+
+# small data dimensions keep the suite fast; the architecture is the paper's
+SMALL = dict(feature_channels=16, feature_hw=(2, 3), appearance_dim=8, hidden=32, d_model=32,
+             ffn_dim=32, bc_hidden=32, precision="fp32")
+
+
+def make_obs(cfg: ModelConfig, batch: int = 2, steps: int = 1, seed: int = 0, pad: int = 0) -> Observations:
+    g = torch.Generator().manual_seed(seed)
+    frames = steps + cfg.seq_len - 1
+    present = torch.rand(batch, frames, 22, generator=g) < 0.5
+    valid = torch.ones(batch, frames, dtype=torch.bool)
+    valid[:, :pad] = False
+    present &= valid[..., None]
+    m = present[..., None].float()
+    return Observations(
+        features=torch.randn(batch, frames, cfg.feature_channels, *cfg.feature_hw, generator=g),
+        nodes=torch.rand(batch, frames, 22, 7, generator=g) * m,
+        appearance=torch.randn(batch, frames, 22, cfg.appearance_dim, generator=g) * m,
+        present=present,
+        valid=valid,
+        target=torch.randint(0, 22, (batch,), generator=g),
+    )
+
+
+def cfg_of(**kw) -> ModelConfig:
+    return ModelConfig(**{**SMALL, **kw})
+
+
+SWITCHES = [dict(crg=c, temporal=t, spatial=s, region=r) for c, t, s, r in itertools.product([True, False], repeat=4)]
+VARIANTS = (
+    SWITCHES
+    + [dict(graph=g) for g in ("distance", "attention", "recurrent")]
+    + [dict(variant="baseline"), dict(seq_len=1), dict(seq_len=6), dict(heads=1, layers=1),
+       dict(heads=8, layers=3), dict(gcn_order=2), dict(region_causal=True)]
+)
+
+
+@pytest.mark.parametrize("kw", VARIANTS, ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()))
+def test_shapes(kw):
+    cfg = cfg_of(**kw)
+    model = build_model(cfg, seed=0)
+    b, t = 2, 3
+    obs = make_obs(cfg, b, t)
+    rep, maps = model.represent(obs, return_maps=True)
+    assert rep.shape == (b, t, model.rep_dim)
+    assert torch.isfinite(rep).all()
+    prev = torch.randint(0, NUM_ACTIONS + 1, (b, t))
+    logits, value, (h, c) = model.policy(rep, prev, obs.target, None)
+    assert logits.shape == (b, t, NUM_ACTIONS) and value.shape == (b, t)
+    assert h.shape == c.shape == (cfg.lstm_layers, b, cfg.hidden)
+    assert model.action_head(rep, obs.target).shape == (b, t, NUM_ACTIONS)
+    if cfg.variant == "baseline":
+        assert maps == {}
+        return
+    length, hw = cfg.seq_len, cfg.num_tokens
+    if cfg.graph == "crg":
+        assert maps["adjacency"].shape == (22, 22)
+    else:
+        assert maps["adjacency"].shape == (b, t, 22, 22)
+    assert ("temporal" in maps) == cfg.temporal and ("spatial" in maps) == cfg.spatial
+    assert ("region" in maps) == cfg.region
+    if cfg.temporal:
+        assert maps["temporal"].shape == (b, t, 22, cfg.heads, length, length)
+    if cfg.spatial:
+        assert maps["spatial"].shape == (b, t, 22, cfg.heads, length)
+    if cfg.region:
+        assert maps["region"].shape == (b, t, cfg.heads, hw, 22)
+        assert maps["region_self"].shape == (b, t, cfg.heads, hw, hw)
+        assert torch.allclose(maps["region"].sum(-1), torch.ones(()), atol=1e-5)
+
+
+@pytest.mark.parametrize("graph", ["crg", "distance", "attention", "recurrent"])
+def test_adjacency_row_stochastic(graph):
+    cfg = cfg_of(graph=graph)
+    model = build_model(cfg, seed=1)
+    _, maps = model.represent(make_obs(cfg, 2, 2), return_maps=True)
+    a = maps["adjacency"]
+    assert (a >= 0).all()
+    assert torch.allclose(a.sum(-1), torch.ones(()), atol=1e-5)
+    if graph == "crg":
+        assert torch.equal(a, model.extractor.graph.learned_adjacency())
+
+
+@pytest.mark.parametrize("kw", [{}, dict(graph="distance"), dict(graph="attention"), dict(graph="recurrent"),
+                                dict(variant="baseline"), dict(region=False)])
+def test_absent_rows_contribute_nothing(kw):
+    cfg = cfg_of(**kw)
+    model = build_model(cfg, seed=0)
+    obs = make_obs(cfg, 2, 2)
+    rep = model.represent(obs)
+    absent = ~obs.present[..., None]
+    noisy = obs._replace(
+        nodes=obs.nodes + 5 * torch.randn_like(obs.nodes) * absent,
+        appearance=obs.appearance + 5 * torch.randn_like(obs.appearance) * absent,
+    )
+    assert torch.allclose(model.represent(noisy), rep, atol=1e-5)
+
+
+@pytest.mark.parametrize("kw", [{}, dict(graph="recurrent"), dict(graph="distance"), dict(temporal=False)])
+def test_padding_frames_change_nothing(kw):
+    cfg = cfg_of(**kw)
+    model = build_model(cfg, seed=0)
+    obs = make_obs(cfg, 2, 1, pad=2)
+    rep = model.represent(obs)
+    pad = ~obs.valid
+    noisy = obs._replace(
+        features=obs.features + torch.randn_like(obs.features) * pad[..., None, None, None],
+        nodes=obs.nodes + torch.rand_like(obs.nodes) * pad[..., None, None],
+        appearance=obs.appearance + torch.randn_like(obs.appearance) * pad[..., None, None],
+        present=obs.present | pad[..., None],
+    )
+    assert torch.allclose(model.represent(noisy), rep, atol=1e-5)
+
+
+@pytest.mark.parametrize("kw", SWITCHES[:1] + [dict(graph=g) for g in ("distance", "attention", "recurrent")]
+                         + [dict(temporal=False), dict(spatial=False), dict(region=False), dict(crg=False),
+                            dict(variant="baseline"), dict(gcn_order=2)])
+def test_gradients_reach_every_parameter(kw):
+    cfg = cfg_of(**kw)
+    model = build_model(cfg, seed=0)
+    obs = make_obs(cfg, 3, 2)
+    rep = model.represent(obs)
+    prev = torch.tensor([[6, 0], [1, 2], [3, 4]])
+    logits, value, _ = model.policy(rep, prev, obs.target)
+    loss = logits.square().mean() + value.square().mean() + model.action_head(rep, obs.target).square().mean()
+    loss.backward()
+    dead = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not dead, dead
+    if cfg.variant != "baseline" and cfg.graph in ("crg", "recurrent") and cfg.crg:
+        assert model.extractor.graph.E1.grad.abs().sum() > 0
+
+
+def test_disabled_modules_have_no_parameters():
+    names = {n for n, _ in build_model(cfg_of(), 0).named_parameters()}
+    assert any(n.startswith("extractor.graph.E1") for n in names)
+    for switch, prefixes in [
+        ("temporal", ("extractor.temporal",)),
+        ("spatial", ("extractor.spatial", "extractor.node_pos")),
+        ("region", ("extractor.region", "extractor.input_proj")),
+        ("crg", ("extractor.graph.E",)),
+    ]:
+        off = {n for n, _ in build_model(cfg_of(**{switch: False}), 0).named_parameters()}
+        assert not [n for n in off if n.startswith(prefixes)], switch
+        assert [n for n in names if n.startswith(prefixes)], switch
+    dist = {n for n, _ in build_model(cfg_of(graph="distance"), 0).named_parameters()}
+    assert not [n for n in dist if n.startswith("extractor.graph.") and not n.startswith("extractor.graph.W")]
+    base = {n for n, _ in build_model(cfg_of(variant="baseline"), 0).named_parameters()}
+    assert {n.split(".")[1] for n in base if n.startswith("extractor.")} == {"fc"}
+
+
+def test_seeded_construction_is_deterministic():
+    cfg = cfg_of(graph="recurrent")
+    a, b, c = build_model(cfg, 3), build_model(cfg, 3), build_model(cfg, 4)
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+@pytest.mark.parametrize("kw", [{}, dict(graph="recurrent"), dict(graph="attention"), dict(variant="baseline")])
+def test_batched_windows_equal_single_windows(kw):
+    cfg = cfg_of(seq_len=3, **kw)
+    model = build_model(cfg, seed=0)
+    t = 4
+    obs = make_obs(cfg, 2, t, pad=1)
+    rep = model.represent(obs)
+    for step in range(t):
+        window = Observations(*(x[:, step : step + cfg.seq_len] for x in obs[:5]), obs.target)
+        assert torch.allclose(model.represent(window)[:, 0], rep[:, step], atol=1e-5)
+
+
+def test_policy_sequence_equals_stepping():
+    cfg = cfg_of()
+    model = build_model(cfg, seed=0)
+    b, t = 3, 5
+    rep = torch.randn(b, t, model.rep_dim)
+    prev = torch.randint(0, NUM_ACTIONS + 1, (b, t))
+    target = torch.randint(0, 22, (b,))
+    state0 = (torch.randn(cfg.lstm_layers, b, cfg.hidden), torch.randn(cfg.lstm_layers, b, cfg.hidden))
+    logits, value, (h, c) = model.policy(rep, prev, target, state0)
+    state = state0
+    for step in range(t):
+        lg, v, state = model.policy(rep[:, step : step + 1], prev[:, step : step + 1], target, state)
+        assert torch.allclose(lg[:, 0], logits[:, step], atol=1e-5)
+        assert torch.allclose(v[:, 0], value[:, step], atol=1e-5)
+    assert torch.allclose(state[0], h, atol=1e-5) and torch.allclose(state[1], c, atol=1e-5)
+    zero = model.initial_state(b)
+    assert torch.allclose(model.policy(rep, prev, target, None)[0], model.policy(rep, prev, target, zero)[0])
+
+
+def test_full_model_overfits_tiny_batch():
+    torch.manual_seed(0)
+    cfg = cfg_of()
+    model = build_model(cfg, seed=0)
+    obs = make_obs(cfg, 16, 1, seed=5)
+    labels = torch.randint(0, NUM_ACTIONS, (16, 1))
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(150):
+        logits = model.action_head(model.represent(obs), obs.target)
+        loss = torch.nn.functional.cross_entropy(logits.flatten(0, 1), labels.flatten())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if (logits.argmax(-1) == labels).all():
+            break
+    assert (model.action_head(model.represent(obs), obs.target).argmax(-1) == labels).all()
+
+
+def test_bf16_close_to_fp32():
+    cfg = cfg_of()
+    fp32 = build_model(cfg, seed=0)
+    bf16 = build_model(dataclasses.replace(cfg, precision="bf16"), seed=0)
+    obs = make_obs(cfg, 2, 2)
+    a, b = fp32.represent(obs), bf16.represent(obs)
+    assert b.dtype == torch.float32
+    assert (a - b).abs().max() < 0.1 * a.abs().max()
+
+
+def test_config_roundtrip_and_validation():
+    cfg = cfg_of(graph="attention", seq_len=6)
+    d = cfg.to_dict()
+    assert ModelConfig.from_dict(d) == cfg and isinstance(ModelConfig.from_dict(d).feature_hw, tuple)
+    for bad in (dict(graph="nope"), dict(variant="x"), dict(seq_len=0), dict(d_model=30, heads=4),
+                dict(crg=False, graph="distance"), dict(precision="fp8")):
+        with pytest.raises(CrgnavError):
+            cfg_of(**bad).validate()
+    with pytest.raises(CrgnavError):
+        ModelConfig.from_dict({**d, "bogus": 1})
+
+    class FakeDataset:
+        feature_shape = (512, 7, 7)
+        appearance_dim = 64
+
+    got = ModelConfig.for_dataset(FakeDataset(), seq_len=2)
+    assert got.feature_hw == (7, 7) and got.appearance_dim == 64 and got.seq_len == 2
+    model = build_model(cfg_of(), 0)
+    with pytest.raises(CrgnavError):
+        model.represent(make_obs(cfg_of(feature_hw=(3, 3)), 1, 1))

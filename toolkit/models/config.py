@@ -1,0 +1,152 @@
+"""One frozen dataclass for every model the paper compares: CRG-TSR, its ablations, the Baseline.
+
+Checkpoints store ``config.to_dict()`` and rebuild with ``ModelConfig.from_dict``; the data
+dimensions (feature map, appearance width) come from the dataset via
+``ModelConfig.for_dataset(dataset, **overrides)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from toolkit.errors import CrgnavError
+
+VARIANTS: tuple[str, ...] = ("crg-tsr", "baseline")
+GRAPHS: tuple[str, ...] = ("crg", "distance", "attention", "recurrent")
+PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of a navigation model (the defaults are the paper's CRG-TSR)."""
+
+    variant: str = "crg-tsr"
+    """"crg-tsr", or "baseline": the paper's vanilla Baseline (detection node features and the
+    globally pooled backbone map, concatenated, one linear + ReLU, straight into the LSTM)."""
+    crg: bool = True
+    """Learned category relation graph. Off: identity adjacency (no mixing between category
+    nodes anywhere: GCN, ReLU(A F_a) and the SDGCN layers become per-node)."""
+    temporal: bool = True
+    """Temporal attention over the last L graph representations (off: no history is used, the
+    spatial module attends to the current frame's graph only)."""
+    spatial: bool = True
+    """Spatial attention (query: current graph + node position) and its SDGCN."""
+    region: bool = True
+    """Region attention over the image tokens (off: F = flattened graph tokens + the globally
+    average-pooled backbone map)."""
+    graph: str = "crg"
+    """Adjacency construction (Table 6): "crg" learned E1 E2, "distance" fixed Gaussian kernel
+    of the detections' (centre x, centre y, depth) distance, "attention" per-frame
+    softmax(X Wq (X Wk)^T), "recurrent" E1 E2 evolved by a GRU cell over the window."""
+    seq_len: int = 4
+    """L, frames per window (Table 4); observations carry T' = T + L - 1 frames."""
+    heads: int = 4
+    """Heads of every multi-head attention (Table 5)."""
+    layers: int = 2
+    """Layers of each attention module: temporal, spatial, region (Table 5)."""
+    d_model: int = 128
+    """Width of graph nodes, attention modules and image tokens (C_f = C_g)."""
+    dict_dim: int = 10
+    """C of the node dictionaries E1, E2 (22 x C)."""
+    gcn_order: int = 1
+    """1: the paper's Z = ReLU(A X W); 2: the authors' diffusion GCN ReLU([X, AX, A^2 X] W)."""
+    ffn_dim: int = 256
+    """Hidden width of the region module's feed-forward layer."""
+    region_causal: bool = False
+    """Causal mask (raster order) in the region self-attention; the paper's "masked" MHA is
+    the transformer-decoder block, whose mask means nothing over image tokens, so off."""
+    distance_sigma: float = 0.5
+    """Kernel width (normalized box units / metres) of the "distance" graph."""
+    hidden: int = 512
+    """LSTM hidden size."""
+    lstm_layers: int = 2
+    """Stacked LSTM layers."""
+    action_embed: int = 16
+    """Previous-action embedding width (7 rows: 6 actions + 'none' at episode start)."""
+    target_embed: int = 32
+    """Target-category embedding width (policy and bc_head; a documented deviation)."""
+    bc_hidden: int = 256
+    """Hidden width of the pretraining action head."""
+    baseline_dim: int = 512
+    """Representation width of the Baseline."""
+    precision: str = "auto"
+    """Matmul precision: "fp32"; "bf16" (CPU/GPU autocast, fp32 weights, softmax, norms,
+    attention and LSTM state); "auto" = bf16 on CPUs with AMX-BF16 (about 8x faster matmuls
+    there), fp32 everywhere else."""
+    # data dimensions, filled from the dataset
+    feature_channels: int = 512
+    """C of the backbone map (ResNet18 layer4)."""
+    feature_hw: tuple[int, int] = (4, 4)
+    """(h, w) of the backbone map: 4 x 4 at 128 px, 7 x 7 at 224 px."""
+    appearance_dim: int = 256
+    """Ca, width of the per-category appearance vector."""
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def node_dim(self) -> int:
+        """Width of a node's input X: 7 detection values, the target indicator, appearance."""
+        return 8 + self.appearance_dim
+
+    @property
+    def num_tokens(self) -> int:
+        """HW, the number of image tokens."""
+        return self.feature_hw[0] * self.feature_hw[1]
+
+    # ------------------------------------------------------------------ io
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["feature_hw"] = list(self.feature_hw)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise CrgnavError(f"unknown model config keys: {', '.join(unknown)}")
+        d = dict(d)
+        if "feature_hw" in d:
+            d["feature_hw"] = tuple(int(v) for v in d["feature_hw"])
+        return cls(**d).validate()
+
+    @classmethod
+    def for_dataset(cls, dataset: Any, **overrides: Any) -> ModelConfig:
+        """A config whose data dimensions match ``dataset`` (an ``OfflineDataset``)."""
+        c, h, w = (int(v) for v in dataset.feature_shape)
+        base = {"feature_channels": c, "feature_hw": (h, w), "appearance_dim": int(dataset.appearance_dim)}
+        base.update(overrides)
+        if "feature_hw" in base:
+            base["feature_hw"] = tuple(int(v) for v in base["feature_hw"])
+        return cls(**base).validate()
+
+    def validate(self) -> ModelConfig:
+        """Raise ``CrgnavError`` for impossible combinations; return self."""
+        problems = []
+        if self.variant not in VARIANTS:
+            problems.append(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.graph not in GRAPHS:
+            problems.append(f"graph must be one of {GRAPHS}, got {self.graph!r}")
+        if not self.crg and self.graph != "crg":
+            problems.append(f"crg=False (identity adjacency) contradicts graph={self.graph!r}")
+        for name in ("seq_len", "heads", "layers", "d_model", "dict_dim", "ffn_dim", "hidden",
+                     "lstm_layers", "action_embed", "target_embed", "bc_hidden", "baseline_dim",
+                     "feature_channels", "appearance_dim"):
+            if int(getattr(self, name)) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.heads:
+            problems.append(f"d_model ({self.d_model}) must be divisible by heads ({self.heads})")
+        if self.d_model % 4:
+            problems.append(f"d_model ({self.d_model}) must be divisible by 4 (2-D sine embedding)")
+        if self.precision not in PRECISIONS:
+            problems.append(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.gcn_order not in (1, 2):
+            problems.append(f"gcn_order must be 1 or 2, got {self.gcn_order}")
+        if len(self.feature_hw) != 2 or min(self.feature_hw) < 1:
+            problems.append(f"feature_hw must be two positive ints, got {self.feature_hw}")
+        if self.distance_sigma <= 0:
+            problems.append(f"distance_sigma must be > 0, got {self.distance_sigma}")
+        if problems:
+            raise CrgnavError("invalid model config: " + "; ".join(problems))
+        return self

@@ -1,0 +1,131 @@
+"""Small building blocks: multi-head attention with readable maps, SDGCN, 2-D sine embedding,
+and a stacked LSTM whose first-layer input projection is batched over time."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class MultiHeadAttention(nn.Module):
+    """Batched MHA over (M, Lq, d) queries and (M, Lk, d) memory; optional key mask (M, Lk).
+
+    Uses ``F.scaled_dot_product_attention`` unless the weights are asked for, in which case it
+    computes the same thing explicitly and returns the weights (M, heads, Lq, Lk).
+    """
+
+    def __init__(self, d_model: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(d_model, d_model)
+        self.kv = nn.Linear(d_model, 2 * d_model)
+        self.out = nn.Linear(d_model, d_model)
+
+    def forward(
+        self,
+        query: Tensor,
+        memory: Tensor,
+        key_mask: Tensor | None = None,
+        need_weights: bool = False,
+        causal: bool = False,
+    ) -> tuple[Tensor, Tensor | None]:
+        m, lq, d = query.shape
+        lk = memory.shape[1]
+        h, dh = self.heads, d // self.heads
+        q = self.q(query).view(m, lq, h, dh).transpose(1, 2)  # (M, h, Lq, dh)
+        k, v = self.kv(memory).view(m, lk, 2, h, dh).permute(2, 0, 3, 1, 4)  # 2 x (M, h, Lk, dh)
+        mask = None
+        if key_mask is not None:
+            mask = key_mask[:, None, None, :]  # (M, 1, 1, Lk), True = attend
+        if causal:
+            tri = torch.ones(lq, lk, dtype=torch.bool, device=query.device).tril()
+            mask = tri if mask is None else mask & tri
+        weights = None
+        if torch.is_autocast_enabled(q.device.type):
+            # tiny attentions: fp32 kernels beat the bf16 ones on CPU; q @ k stays accurate
+            q, k, v = q.float(), k.float(), v.float()
+        if need_weights:
+            scores = q @ k.transpose(-1, -2) / math.sqrt(dh)  # (M, h, Lq, Lk)
+            if mask is not None:
+                scores = scores.masked_fill(~mask, float("-inf"))
+            weights = scores.softmax(-1)
+            out = weights @ v
+        else:
+            with torch.autocast(q.device.type, enabled=False):
+                out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (M, h, Lq, dh)
+        out = out.transpose(1, 2).reshape(m, lq, d)
+        return self.out(out), weights
+
+
+class SDGCN(nn.Module):
+    """Spatial dynamic GCN (authors' "spatial attention scaled GCN"):
+    ReLU(Theta((A * softmax(X X^T / sqrt(d)) / sqrt(d)) X)) over the node axis.
+
+    ``adj`` is None (identity adjacency: the product keeps only the diagonal) or broadcastable
+    to (..., N, N).
+    """
+
+    def __init__(self, d_model: int) -> None:
+        super().__init__()
+        self.theta = nn.Linear(d_model, d_model)
+
+    def forward(self, x: Tensor, adj: Tensor | None) -> Tensor:  # x (..., N, d)
+        scale = 1.0 / math.sqrt(x.shape[-1])
+        sim = (x @ x.transpose(-1, -2) * scale).softmax(-1)  # (..., N, N)
+        if adj is None:
+            mixed = torch.diagonal(sim, dim1=-2, dim2=-1).unsqueeze(-1) * x * scale
+        else:
+            mixed = (adj * sim * scale) @ x
+        return F.relu(self.theta(mixed))
+
+
+def sine_position_2d(h: int, w: int, d_model: int) -> Tensor:
+    """DETR-style 2-D sine embedding (h * w, d_model): half the channels for y, half for x."""
+    quarter = d_model // 4
+    freq = 1.0 / (10000 ** (torch.arange(quarter, dtype=torch.float32) / quarter))
+    ys = (torch.arange(h, dtype=torch.float32) + 0.5) / h * 2 * math.pi
+    xs = (torch.arange(w, dtype=torch.float32) + 0.5) / w * 2 * math.pi
+    ey = torch.cat([torch.sin(ys[:, None] * freq), torch.cos(ys[:, None] * freq)], -1)  # (h, d/2)
+    ex = torch.cat([torch.sin(xs[:, None] * freq), torch.cos(xs[:, None] * freq)], -1)  # (w, d/2)
+    pos = torch.cat([ey[:, None, :].expand(h, w, -1), ex[None, :, :].expand(h, w, -1)], -1)
+    return pos.reshape(h * w, d_model)
+
+
+class StackedLSTM(nn.Module):
+    """A stack of LSTM cells stepped over time (state (h, c), each (layers, B, H)).
+
+    The first layer's input projection runs once over all T steps; only the recurrent
+    products are stepped. Numerically the standard LSTM (gate order i, f, g, o).
+    Measured on the 2-core CPU this is as fast as ``nn.LSTMCell`` per step and much faster
+    than ``nn.LSTM`` called one token at a time (see benchmarks/bench_models.py).
+    """
+
+    def __init__(self, input_size: int, hidden: int, layers: int) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.ih = nn.ModuleList(nn.Linear(input_size if i == 0 else hidden, 4 * hidden) for i in range(layers))
+        self.hh = nn.ModuleList(nn.Linear(hidden, 4 * hidden, bias=False) for _ in range(layers))
+        bound = 1.0 / math.sqrt(hidden)
+        for lin in [*self.ih, *self.hh]:
+            nn.init.uniform_(lin.weight, -bound, bound)
+        for lin in self.ih:
+            nn.init.zeros_(lin.bias)
+            lin.bias.data[hidden : 2 * hidden] = 1.0  # forget-gate bias
+
+    def forward(self, x: Tensor, state: tuple[Tensor, Tensor]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        hs, cs = list(state[0].unbind(0)), list(state[1].unbind(0))
+        xin = self.ih[0](x)  # (B, T, 4H)
+        outs = []
+        for t in range(x.shape[1]):
+            inp = None
+            for layer in range(len(self.hh)):
+                pre = xin[:, t] if layer == 0 else self.ih[layer](inp)
+                i, f, g, o = (pre + self.hh[layer](hs[layer])).float().chunk(4, -1)
+                c = torch.sigmoid(f) * cs[layer] + torch.sigmoid(i) * torch.tanh(g)
+                inp = torch.sigmoid(o) * torch.tanh(c)
+                hs[layer], cs[layer] = inp, c
+            outs.append(inp)
+        return torch.stack(outs, 1), (torch.stack(hs), torch.stack(cs))

@@ -1,0 +1,1 @@
+"""The offline state-graph dataset: its schema, its builder, and its reader."""

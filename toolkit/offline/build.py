@@ -1,0 +1,426 @@
+"""``toolkit build-dataset``: render every state of every scene into one HDF5 file.
+
+Crash safety: each scene is built into its own part file (``OUT.parts/ID.h5``, written
+atomically), and the output is assembled from finished parts into a temporary file that
+is renamed over ``OUT``. So ``OUT`` is always a valid file of complete scenes, Ctrl-C
+assembles what is finished, and rerunning the same command skips finished scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.constants import (
+    ACTIONS,
+    AGENT_RADIUS,
+    CAMERA_FOV,
+    CAMERA_HEIGHT,
+    CATEGORIES,
+    GRID_SIZE,
+    HORIZONS,
+    MIN_TARGET_PIXEL_FRACTION,
+    NUM_CATEGORIES,
+    ROOM_TYPES,
+    ROTATIONS,
+    SUCCESS_DISTANCE,
+)
+from toolkit.errors import CrgnavError
+from toolkit.offline import schema
+from toolkit.offline.presets import (
+    BuildConfig,
+    available_presets,
+    load_preset,
+    scene_plan,
+    split_counts,
+)
+
+CHUNK = 128  # states rendered and passed through the backbone together
+TIMING_KEYS = ("render", "backbone", "detections", "graph", "write")
+
+
+@dataclass(frozen=True)
+class SceneTask:
+    scene_id: str
+    room_type: str
+    split: str
+    seed: int
+
+
+# ---------------------------------------------------------------------- one scene
+_BACKBONES: dict = {}
+
+
+def _backbone(cfg: BuildConfig):
+    from toolkit.offline.perception import Backbone
+
+    key = (cfg.backbone, cfg.seed)
+    if key not in _BACKBONES:
+        _BACKBONES[key] = Backbone(cfg.backbone, cfg.seed)
+    return _BACKBONES[key]
+
+
+def build_scene(task: SceneTask, cfg: BuildConfig, parts_dir: Path) -> dict:
+    """Build one scene into ``parts_dir/ID.h5``; return its size and timing split."""
+    import h5py
+
+    from toolkit.offline.graph import (
+        goal_distances,
+        grid_states,
+        grid_transitions,
+        names,
+        scene_graph,
+    )
+    from toolkit.offline.perception import NoiseConfig, apply_noise, detect, pool_boxes
+    from toolkit.scenes import SceneConfig, SceneWorld, free_positions, generate_scene
+
+    timing = dict.fromkeys(TIMING_KEYS, 0.0)
+    t0 = time.perf_counter()
+    spec = generate_scene(task.room_type, task.seed, SceneConfig(size_scale=cfg.size_scale))
+    positions = free_positions(spec)
+    states = grid_states(positions)
+    transitions = grid_transitions(positions)
+    timing["graph"] += time.perf_counter() - t0
+    s = len(states)
+    backbone = _backbone(cfg)
+    noise = NoiseConfig(cfg.miss_prob, cfg.box_jitter, cfg.false_positive_rate)
+    arrays: dict[str, np.ndarray] = {}
+    features = appearance = None
+    boxes = np.zeros((s, NUM_CATEGORIES, 4), np.float32)
+    conf = np.zeros((s, NUM_CATEGORIES), np.float32)
+    depth_mean = np.zeros((s, NUM_CATEGORIES), np.float32)
+    present = np.zeros((s, NUM_CATEGORIES), bool)
+    pixels = np.zeros((s, NUM_CATEGORIES), np.int32)
+    distance = np.full((s, NUM_CATEGORIES), np.inf, np.float32)
+    goal = np.zeros((s, NUM_CATEGORIES), bool)
+    size = cfg.image_size
+    if cfg.keep_images:
+        arrays["rgb"] = np.zeros((s, size, size, 3), np.uint8)
+        arrays["depth"] = np.zeros((s, size, size), np.float16)
+    with SceneWorld(spec, size) as world:
+        for start in range(0, s, CHUNK):
+            stop = min(s, start + CHUNK)
+            t = time.perf_counter()
+            frames = [world.render(float(x), float(z), int(r), int(h)) for x, z, r, h in states[start:stop]]
+            timing["render"] += time.perf_counter() - t
+            t = time.perf_counter()
+            l3, l4 = backbone(np.stack([f.rgb for f in frames]))
+            timing["backbone"] += time.perf_counter() - t
+            t = time.perf_counter()
+            if features is None:
+                features = np.zeros((s, *l4.shape[1:]), np.float16)
+                appearance = np.zeros((s, NUM_CATEGORIES, l3.shape[1]), np.float16)
+            features[start:stop] = l4
+            for k, frame in enumerate(frames):
+                i = start + k
+                det = detect(frame.instance, frame.category, frame.depth, frame.distance)
+                if noise.enabled:
+                    apply_noise(det, frame.depth, noise, np.random.default_rng([cfg.seed, task.seed, i]))
+                boxes[i], conf[i], depth_mean[i], present[i] = det.boxes, det.confidence, det.depth, det.present
+                pixels[i], distance[i], goal[i] = det.pixels, det.distance, det.goal
+                appearance[i] = pool_boxes(l3[k], det.boxes, det.present)
+                if cfg.keep_images:
+                    arrays["rgb"][i] = frame.rgb
+                    arrays["depth"][i] = frame.depth
+            timing["detections"] += time.perf_counter() - t
+    t = time.perf_counter()
+    graph = scene_graph(states, transitions)
+    dist = goal_distances(graph, goal)
+    episodes = None
+    if task.split != "train":
+        episodes = sample_episodes(states, goal, dist, cfg.episodes_per_scene, [cfg.seed, task.seed])
+    timing["graph"] += time.perf_counter() - t
+    t = time.perf_counter()
+    arrays.update({
+        "states": states, "transitions": transitions, "goal": goal, "distance": dist,
+        "features": features, "detections/boxes": boxes, "detections/confidence": conf,
+        "detections/depth": depth_mean, "detections/present": present,
+        "detections/appearance": appearance, "visibility/pixels": pixels,
+        "visibility/distance": distance,
+    })
+    attrs = {"room_type": task.room_type, "split": task.split, "seed": task.seed, "spec": spec.to_json()}
+    part = parts_dir / f"{task.scene_id}.h5"
+    tmp = part.with_suffix(".h5.tmp")
+    with h5py.File(tmp, "w") as fh:
+        schema.write_scene(fh, task.scene_id, attrs, arrays, names(states), episodes)
+    os.replace(tmp, part)
+    timing["write"] += time.perf_counter() - t
+    return {"scene_id": task.scene_id, "states": s, "timing": timing}
+
+
+def sample_episodes(states, goal, dist, count: int, seed) -> np.ndarray:
+    """Fixed evaluation episodes: a reachable target of the scene, a horizon-0 start that
+    is not already a success. Rows: start (local id), target, L_opt."""
+    rng = np.random.default_rng(seed)
+    targets = np.flatnonzero(goal.any(axis=0))
+    rows = []
+    for _ in range(count):
+        target = int(rng.choice(targets))
+        starts = np.flatnonzero((states[:, 3] == 0) & (dist[:, target] > 1))
+        if len(starts) == 0:
+            continue
+        start = int(rng.choice(starts))
+        rows.append((start, target, int(dist[start, target])))
+    return np.array(rows, dtype=np.int32).reshape(-1, 3)
+
+
+def _worker_init(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _build_one(args) -> dict:
+    task, cfg, parts_dir = args
+    return build_scene(task, cfg, Path(parts_dir))
+
+
+# ---------------------------------------------------------------------- the file
+def file_attributes(cfg: BuildConfig, feature_shape, appearance_dim: int, identity: dict) -> dict:
+    from toolkit import __version__
+    from toolkit.offline.perception import NoiseConfig, noise_json
+    from toolkit.scenes import GENERATOR_VERSION
+
+    return {
+        "format": schema.FORMAT,
+        "schema_version": schema.SCHEMA_VERSION,
+        "categories": json.dumps(list(CATEGORIES)),
+        "actions": json.dumps(list(ACTIONS)),
+        "room_types": json.dumps(list(ROOM_TYPES)),
+        "grid_size": GRID_SIZE,
+        "rotations": json.dumps(list(ROTATIONS)),
+        "horizons": json.dumps(list(HORIZONS)),
+        "image_size": cfg.image_size,
+        "camera_fov": CAMERA_FOV,
+        "camera_height": CAMERA_HEIGHT,
+        "success_distance": SUCCESS_DISTANCE,
+        "min_target_pixel_fraction": MIN_TARGET_PIXEL_FRACTION,
+        "agent_radius": AGENT_RADIUS,
+        "feature_shape": json.dumps([int(v) for v in feature_shape]),
+        "appearance_dim": int(appearance_dim),
+        "backbone": json.dumps(identity),
+        "noise": noise_json(NoiseConfig(cfg.miss_prob, cfg.box_jitter, cfg.false_positive_rate)),
+        "build_config": json.dumps(cfg.to_dict()),
+        "config_fingerprint": cfg.fingerprint(),
+        "generator_version": str(GENERATOR_VERSION),
+        "crgnav_version": __version__,
+    }
+
+
+def assemble(out: Path, attrs: dict, sources: list[tuple[Path, str]]) -> None:
+    """Write ``out`` atomically from (file, scene_id) sources: raw chunk copies, no re-encoding."""
+    import h5py
+
+    from toolkit.io import atomic_path
+
+    with atomic_path(out, suffix=".h5.tmp") as tmp, h5py.File(tmp, "w") as dst:
+        for key, value in attrs.items():
+            dst.attrs[key] = value
+        scenes = dst.create_group(schema.SCENES_GROUP)
+        for path, scene_id in sorted(sources, key=lambda p: p[1]):
+            with h5py.File(path, "r") as src:
+                src.copy(src[schema.SCENES_GROUP][scene_id], scenes, name=scene_id)
+
+
+def existing_scenes(out: Path, fingerprint: str, force: bool) -> list[str]:
+    """Scenes already complete in ``out`` with the same build config."""
+    from toolkit.offline.dataset import check_file, complete_scene_ids
+
+    if not out.exists() or force:
+        return []
+    with check_file(out) as fh:
+        if fh.attrs.get("config_fingerprint") != fingerprint:
+            raise CrgnavError(
+                f"{out} exists and was built with a different config; use --force to rebuild it or choose another --out"
+            )
+        return complete_scene_ids(fh)
+
+
+def finished_parts(parts_dir: Path, wanted: set[str]) -> dict[str, Path]:
+    import h5py
+
+    done = {}
+    for part in sorted(parts_dir.glob("*.h5")):
+        if part.stem not in wanted:
+            continue
+        try:
+            with h5py.File(part, "r") as fh:
+                if fh[schema.SCENES_GROUP][part.stem].attrs.get(schema.COMPLETE_ATTR, False):
+                    done[part.stem] = part
+        except (OSError, KeyError):
+            part.unlink()  # a torn part from a crash: rebuild it
+    return done
+
+
+def parse_shard(spec: str | None) -> tuple[int, int]:
+    if spec is None:
+        return 1, 1
+    try:
+        k, n = (int(v) for v in spec.split("/"))
+    except ValueError:
+        raise CrgnavError(f"bad shard spec {spec!r}; expected K/N such as 1/4") from None
+    if not (n >= 1 and 1 <= k <= n):
+        raise CrgnavError(f"bad shard spec {spec!r}; need 1 <= K <= N")
+    return k, n
+
+
+def build_dataset(cfg: BuildConfig, out: Path, workers: int = 1, shard: tuple[int, int] = (1, 1),
+                  force: bool = False, progress: bool = True) -> dict:
+    """Build (or resume) ``out``; return a summary with states/s and the timing split."""
+    from tqdm import tqdm
+
+    cfg.validate()
+    k, n = shard
+    plan = [SceneTask(*row) for i, row in enumerate(scene_plan(cfg)) if i % n == k - 1]
+    if not plan:
+        raise CrgnavError(f"shard {k}/{n} has no scenes")
+    out = Path(out)
+    parts_dir = out.with_name(out.name + ".parts")
+    if force:
+        shutil.rmtree(parts_dir, ignore_errors=True)
+    in_out = set(existing_scenes(out, cfg.fingerprint(), force))
+    from toolkit.io import ensure_writable_dir
+
+    ensure_writable_dir(out)
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    wanted = {t.scene_id for t in plan}
+    parts = finished_parts(parts_dir, wanted)
+    todo = [t for t in plan if t.scene_id not in in_out and t.scene_id not in parts]
+    backbone = _backbone(cfg)  # fail fast on bad weights, before spawning workers
+    totals = dict.fromkeys(TIMING_KEYS, 0.0)
+    states = 0
+    started = time.perf_counter()
+    interrupted = False
+    bar = tqdm(total=len(plan), initial=len(plan) - len(todo), unit="scene", desc="build-dataset",
+               disable=not progress)
+    results = []
+    try:
+        if todo:
+            results_iter, pool = _run(todo, cfg, parts_dir, workers)
+            with pool or contextlib.nullcontext():
+                for res in results_iter:
+                    results.append(res)
+                    states += res["states"]
+                    for key in TIMING_KEYS:
+                        totals[key] += res["timing"][key]
+                    parts[res["scene_id"]] = parts_dir / f"{res['scene_id']}.h5"
+                    elapsed = time.perf_counter() - started
+                    bar.set_postfix(states=states, states_per_s=f"{states / max(elapsed, 1e-9):.0f}")
+                    bar.update(1)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    wall = time.perf_counter() - started
+    if todo or not out.exists() or force:
+        _assemble_from(out, cfg, backbone, parts, in_out)
+    done = len(in_out | set(parts))
+    if not interrupted and done == len(plan):
+        shutil.rmtree(parts_dir, ignore_errors=True)
+    summary = {"out": str(out), "scenes": done, "planned": len(plan), "built_now": len(results),
+               "states_built_now": states, "wall_s": wall,
+               "states_per_s": states / wall if wall > 0 and states else 0.0,
+               "timing_s": totals, "interrupted": interrupted}
+    if interrupted:
+        raise KeyboardInterrupt(summary)
+    return summary
+
+
+def _assemble_from(out: Path, cfg: BuildConfig, backbone, parts: dict[str, Path], in_out: set[str]) -> None:
+    import h5py
+
+    from toolkit.offline.perception import APPEARANCE_DIM, FEATURE_CHANNELS, feature_hw
+
+    shape = (FEATURE_CHANNELS, *feature_hw(cfg.image_size))
+    if parts:  # the real shape, should the backbone ever differ from the formula
+        any_part = next(iter(parts.values()))
+        with h5py.File(any_part, "r") as fh:
+            shape = fh[schema.SCENES_GROUP][any_part.stem]["features"].shape[1:]
+    attrs = file_attributes(cfg, shape, APPEARANCE_DIM, backbone.identity)
+    sources = [(p, sid) for sid, p in parts.items() if sid not in in_out]
+    sources += [(out, sid) for sid in in_out]  # read from the old file while writing the new one
+    assemble(out, attrs, sources)
+
+
+def _run(todo, cfg, parts_dir, workers):
+    jobs = [(t, cfg, str(parts_dir)) for t in todo]
+    if workers <= 1:
+        import torch
+
+        torch.set_num_threads(max(1, os.cpu_count() or 1))
+        return map(_build_one, jobs), None
+    import multiprocessing as mp
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(threads,))
+    return pool.imap_unordered(_build_one, jobs), pool
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="smoke", help=f"recipe: {', '.join(available_presets())} or a .json path (default: smoke)")
+    p.add_argument("--out", type=Path, help="output file (default: datasets/build/PRESET.h5)")
+    p.add_argument("--scenes-per-type", type=int, help="scenes per room type, split 4:1:1 into train/val/test")
+    p.add_argument("--image-size", type=int, help="square render size in pixels")
+    p.add_argument("--seed", type=int, help="build seed (scene layouts, episodes, random backbone)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel scene builders (default: cores)")
+    p.add_argument("--backbone", help="ResNet18 weights: random | imagenet | PATH to a state dict")
+    p.add_argument("--keep-images", action="store_true", help="also store RGB and depth (for visualization)")
+    p.add_argument("--noise", metavar="MISS,JITTER,FP", help="detector noise: miss probability, box jitter, false positives per frame")
+    p.add_argument("--shard", metavar="K/N", help="build only the K-th of N disjoint scene subsets")
+    p.add_argument("--force", action="store_true", help="rebuild from scratch")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def config_from_args(args: argparse.Namespace) -> BuildConfig:
+    cfg = load_preset(args.preset)
+    overrides: dict = {}
+    if args.scenes_per_type is not None:
+        overrides.update(zip(("train_scenes", "val_scenes", "test_scenes"), split_counts(args.scenes_per_type)))
+    for name in ("image_size", "seed", "backbone"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
+    if args.keep_images:
+        overrides["keep_images"] = True
+    if args.noise:
+        try:
+            miss, jitter, fp = (float(v) for v in args.noise.split(","))
+        except ValueError:
+            raise CrgnavError(f"bad --noise {args.noise!r}; expected MISS,JITTER,FP such as 0.1,0.02,0.2") from None
+        overrides.update(miss_prob=miss, box_jitter=jitter, false_positive_rate=fp)
+    cfg = replace(cfg, **overrides)
+    cfg.validate()
+    from toolkit.offline.perception import NoiseConfig
+
+    NoiseConfig(cfg.miss_prob, cfg.box_jitter, cfg.false_positive_rate).validate()
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    shard = parse_shard(args.shard)
+    if args.workers < 1:
+        raise CrgnavError(f"--workers must be >= 1, got {args.workers}")
+    out = args.out or Path("datasets/build") / f"{cfg.preset}.h5"
+    try:
+        summary = build_dataset(cfg, out, workers=args.workers, shard=shard, force=args.force,
+                                progress=not args.no_progress)
+    except KeyboardInterrupt as exc:
+        s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else None
+        done = f"{s['scenes']} of {s['planned']} scenes are in {out}; " if s else ""
+        print(f"build-dataset: interrupted; {done}rerun the same command to continue")
+        return 130
+    t = summary["timing_s"]
+    split = ", ".join(f"{k} {v:.1f}s" for k, v in t.items())
+    print(f"wrote {summary['out']}: {summary['scenes']} scenes "
+          f"({summary['built_now']} built now, {summary['states_built_now']} states, "
+          f"{summary['states_per_s']:.0f} states/s; {split})")
+    return 0

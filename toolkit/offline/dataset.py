@@ -1,0 +1,280 @@
+"""Reading a dataset file into memory once, as flat arrays indexed by a global state id.
+
+Every consumer (environment, pretraining, A3C workers, evaluation) goes through
+:func:`open_dataset`. The arrays are concatenated over scenes, and ``transitions`` is
+rewritten to global ids, so a step is one array look-up. :meth:`OfflineDataset.share_memory`
+moves the arrays into shared memory so that worker processes map them instead of copying.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from toolkit.constants import CATEGORIES, NUM_CATEGORIES, SPLITS
+from toolkit.errors import CrgnavError
+from toolkit.offline import schema
+
+NODE_FEATURES = ("x1", "y1", "x2", "y2", "confidence", "label", "depth")
+NODE_DIM = len(NODE_FEATURES)
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    scene_id: str
+    room_type: str
+    split: str
+    seed: int
+    offset: int  # global id of the scene's first state
+    num_states: int
+    spec: str  # the SceneSpec as JSON
+
+    @property
+    def stop(self) -> int:
+        return self.offset + self.num_states
+
+
+@dataclass
+class OfflineDataset:
+    """A dataset held in memory. Global state ``g`` belongs to scene ``scene_of_state[g]``."""
+
+    path: str
+    attrs: dict[str, Any]
+    scenes: list[SceneInfo]
+    states: np.ndarray  # (S, 4) float32
+    transitions: np.ndarray  # (S, 5) int64, global ids
+    goal: np.ndarray  # (S, 22) bool
+    distance: np.ndarray  # (S, 22) int16
+    scene_of_state: np.ndarray  # (S,) int32
+    nodes: np.ndarray | None = None  # (S, 22, 7) float32, see NODE_FEATURES
+    present: np.ndarray | None = None  # (S, 22) bool
+    appearance: np.ndarray | None = None  # (S, 22, Ca) float16
+    features: np.ndarray | None = None  # (S, C, h, w) float16
+    episodes: dict[str, np.ndarray] = field(default_factory=dict)  # split -> (E, 4) int64
+    # episode columns: scene index, start (global id), target category, L_opt
+    _tensors: dict = field(default_factory=dict, repr=False)  # shared-memory backing, if any
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def num_states(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        return tuple(json.loads(self.attrs["feature_shape"]))  # type: ignore[return-value]
+
+    @property
+    def appearance_dim(self) -> int:
+        return int(self.attrs["appearance_dim"])
+
+    @property
+    def fingerprint(self) -> str:
+        """Identifies the build config (not the file): checkpoints record it."""
+        return str(self.attrs["config_fingerprint"])
+
+    def scene_indices(self, split: str | None = None) -> list[int]:
+        return [i for i, s in enumerate(self.scenes) if split is None or s.split == split]
+
+    def local_state(self, global_state: int) -> tuple[int, int]:
+        scene = int(self.scene_of_state[global_state])
+        return scene, int(global_state - self.scenes[scene].offset)
+
+    def targets(self, scene_index: int) -> np.ndarray:
+        """Categories that can be a target in a scene: some state is a goal for them."""
+        s = self.scenes[scene_index]
+        return np.flatnonzero(self.goal[s.offset : s.stop].any(axis=0))
+
+    def graph(self, scene_index: int):
+        """The scene's state graph as a networkx DiGraph over local state ids.
+
+        Nodes carry ``name`` (AI2-THOR key) and ``pose``; edge (u, v) carries ``action``,
+        the lowest-index movement action that takes u to v. Self-loops (blocked moves,
+        LookUp at 0, LookDown at 30) are left out.
+        """
+        from toolkit.offline.graph import scene_graph
+
+        s = self.scenes[scene_index]
+        return scene_graph(self.states[s.offset : s.stop], self.transitions[s.offset : s.stop] - s.offset)
+
+    # ------------------------------------------------------------------ sharing
+    _ARRAYS = ("states", "transitions", "goal", "distance", "scene_of_state", "nodes", "present",
+               "appearance", "features")
+
+    def share_memory(self) -> OfflineDataset:
+        """Move arrays into shared memory (torch), so spawned workers map rather than copy.
+
+        The numpy arrays become views of shared torch tensors; pickling sends the tensors
+        (torch.multiprocessing passes them as handles), and unpickling views them again.
+        """
+        import torch
+
+        if self._tensors:
+            return self
+        tensors = {}
+        for name in self._ARRAYS:
+            array = getattr(self, name)
+            if array is not None:
+                tensors[name] = torch.from_numpy(np.ascontiguousarray(array)).share_memory_()
+        for split, array in self.episodes.items():
+            tensors[f"episodes/{split}"] = torch.from_numpy(np.ascontiguousarray(array)).share_memory_()
+        self._attach(tensors)
+        return self
+
+    def _attach(self, tensors: dict) -> None:
+        self._tensors = tensors
+        for name, tensor in tensors.items():
+            if name.startswith("episodes/"):
+                self.episodes[name.split("/", 1)[1]] = tensor.numpy()
+            else:
+                setattr(self, name, tensor.numpy())
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        if self._tensors:  # shared: send the tensors (handles), not the bytes of the views
+            for name in self._tensors:
+                if name.startswith("episodes/"):
+                    state["episodes"] = {}
+                else:
+                    state[name] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        tensors = state.get("_tensors") or {}
+        self.__dict__.update(state)
+        if tensors:
+            self._attach(tensors)
+
+
+# ---------------------------------------------------------------------- opening
+def check_file(path: str | Path) -> h5py.File:
+    """Open a file read-only and check it is a crgnav dataset of a known schema version."""
+    path = Path(path)
+    if not path.exists():
+        raise CrgnavError(f"dataset not found: {path}")
+    if path.is_dir():
+        raise CrgnavError(f"{path} is a folder, not a dataset file")
+    try:
+        is_hdf5 = h5py.is_hdf5(path)
+    except OSError:
+        is_hdf5 = False
+    if not is_hdf5:
+        raise CrgnavError(f"{path} is not an HDF5 file")
+    try:
+        fh = h5py.File(path, "r")
+    except OSError as exc:
+        raise CrgnavError(f"{path} is truncated or corrupt ({str(exc).splitlines()[0][:120]})") from None
+    fmt = fh.attrs.get("format")
+    if fmt != schema.FORMAT:
+        fh.close()
+        raise CrgnavError(f"{path} is an HDF5 file but not a crgnav dataset (format={fmt!r})")
+    version = int(fh.attrs.get("schema_version", -1))
+    if version != schema.SCHEMA_VERSION:
+        fh.close()
+        raise CrgnavError(
+            f"{path} has schema version {version}; this crgnav reads version {schema.SCHEMA_VERSION}"
+        )
+    if list(json.loads(fh.attrs["categories"])) != list(CATEGORIES):
+        fh.close()
+        raise CrgnavError(f"{path} was built with a different category list")
+    return fh
+
+
+def read_attrs(fh: h5py.File) -> dict[str, Any]:
+    out = {}
+    for key, value in fh.attrs.items():
+        out[key] = value.item() if isinstance(value, np.generic) else value
+    return out
+
+
+def complete_scene_ids(fh: h5py.File) -> list[str]:
+    group = fh.get(schema.SCENES_GROUP)
+    if group is None:
+        return []
+    return sorted(k for k in group if group[k].attrs.get(schema.COMPLETE_ATTR, False))
+
+
+def open_dataset(
+    path: str | Path,
+    splits: tuple[str, ...] | list[str] | None = None,
+    load_observations: bool = True,
+) -> OfflineDataset:
+    """Load the scenes of ``splits`` (all by default) into memory.
+
+    ``load_observations=False`` skips features, detections and appearance: enough for graph
+    work, the expert and the metrics.
+    """
+    for split in splits or ():
+        if split not in SPLITS:
+            raise CrgnavError(f"unknown split {split!r}; choose from {', '.join(SPLITS)}")
+    with check_file(path) as fh:
+        attrs = read_attrs(fh)
+        try:
+            return _load(fh, str(path), attrs, splits, load_observations)
+        except (OSError, KeyError) as exc:
+            raise CrgnavError(f"{path} is truncated or corrupt ({str(exc).splitlines()[0][:120]})") from None
+
+
+def _load(fh, path, attrs, splits, load_observations) -> OfflineDataset:
+    scenes: list[SceneInfo] = []
+    groups = []
+    offset = 0
+    for scene_id in complete_scene_ids(fh):
+        g = fh[schema.SCENES_GROUP][scene_id]
+        split = str(g.attrs["split"])
+        if splits is not None and split not in splits:
+            continue
+        n = int(g["states"].shape[0])
+        scenes.append(SceneInfo(scene_id, str(g.attrs["room_type"]), split, int(g.attrs["seed"]),
+                                offset, n, str(g.attrs["spec"])))
+        groups.append(g)
+        offset += n
+
+    def cat(name: str, dtype=None) -> np.ndarray:
+        parts = [g[name][()] for g in groups]
+        if not parts:
+            dims = schema.file_dims(attrs)
+            dt, template = {**schema.STATE_DATASETS, **schema.OPTIONAL_STATE_DATASETS}[name]
+            return np.zeros((0, *schema.resolve_shape(template, dims)), dtype=dtype or dt)
+        return np.concatenate(parts).astype(dtype, copy=False) if dtype else np.concatenate(parts)
+
+    transitions = cat("transitions", np.int64)
+    scene_of_state = np.zeros(offset, dtype=np.int32)
+    for i, s in enumerate(scenes):
+        transitions[s.offset : s.stop] += s.offset
+        scene_of_state[s.offset : s.stop] = i
+    ds = OfflineDataset(
+        path=path,
+        attrs=attrs,
+        scenes=scenes,
+        states=cat("states"),
+        transitions=transitions,
+        goal=cat("goal"),
+        distance=cat("distance"),
+        scene_of_state=scene_of_state,
+    )
+    if load_observations:
+        present = cat("detections/present")
+        boxes = cat("detections/boxes")
+        label = np.where(present, (np.arange(NUM_CATEGORIES, dtype=np.float32) + 1) / NUM_CATEGORIES, 0)
+        ds.nodes = np.concatenate(
+            [boxes, cat("detections/confidence")[..., None], label[..., None].astype(np.float32),
+             cat("detections/depth")[..., None]], axis=-1).astype(np.float32)
+        ds.nodes[~present] = 0.0
+        ds.present = present
+        ds.appearance = cat("detections/appearance")
+        ds.features = cat("features")
+    for split in SPLITS:
+        rows = []
+        for i, (s, g) in enumerate(zip(scenes, groups)):
+            if s.split == split and schema.EPISODES in g:
+                ep = g[schema.EPISODES][()].astype(np.int64)
+                if len(ep):
+                    rows.append(np.column_stack([np.full(len(ep), i), ep[:, 0] + s.offset, ep[:, 1], ep[:, 2]]))
+        if rows:
+            ds.episodes[split] = np.concatenate(rows)
+    return ds

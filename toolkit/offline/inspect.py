@@ -1,0 +1,165 @@
+"""``toolkit inspect``: a readable summary of a dataset file, and its validation.
+
+Validation re-derives what can be re-derived: goals from the stored visibility, distances
+by an independent BFS over ``transitions``, episodes' L_opt from ``distance``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.constants import NUM_CATEGORIES, NUM_MOVEMENT_ACTIONS, SPLITS
+from toolkit.offline import schema
+
+MAX_PROBLEMS_PER_SCENE = 5
+
+
+def inspect_file(path: str | Path) -> dict:
+    """Summary + validation of a file; raises CrgnavError when it is not a crgnav dataset."""
+    from toolkit.offline.dataset import check_file, read_attrs
+    from toolkit.offline.graph import bfs_distances
+
+    problems: list[str] = []
+    with check_file(path) as fh:
+        attrs = read_attrs(fh)
+        missing = [a for a in schema.FILE_ATTRS if a not in attrs]
+        problems += [f"file attribute {a!r} is missing" for a in missing]
+        dims = schema.file_dims(attrs) if not {"feature_shape", "image_size", "appearance_dim"} & set(missing) else {}
+        thr = float(attrs.get("min_target_pixel_fraction", 0)) * float(attrs.get("image_size", 0)) ** 2
+        success_distance = float(attrs.get("success_distance", 1.5))
+        group = fh.get(schema.SCENES_GROUP)
+        scene_rows = []
+        for scene_id in sorted(group or []):
+            g = group[scene_id]
+            p: list[str] = []
+            if not g.attrs.get(schema.COMPLETE_ATTR, False):
+                problems.append(f"{scene_id}: incomplete scene (ignored by readers)")
+                continue
+            try:
+                row = _check_scene(scene_id, g, dims, thr, success_distance, bfs_distances, p)
+            except (OSError, KeyError, ValueError) as exc:
+                p.append(f"{scene_id}: unreadable ({str(exc).splitlines()[0][:100]})")
+                row = None
+            problems += p[:MAX_PROBLEMS_PER_SCENE]
+            if len(p) > MAX_PROBLEMS_PER_SCENE:
+                problems.append(f"{scene_id}: {len(p) - MAX_PROBLEMS_PER_SCENE} more problems")
+            if row:
+                scene_rows.append(row)
+    if not scene_rows:
+        problems.append("the file holds no complete scene")
+    return {
+        "path": str(path),
+        "schema_version": int(attrs.get("schema_version", -1)),
+        "scenes": len(scene_rows),
+        "states": int(sum(r["states"] for r in scene_rows)),
+        "splits": {s: sum(r["split"] == s for r in scene_rows) for s in SPLITS},
+        "room_types": dict(Counter(r["room_type"] for r in scene_rows)),
+        "episodes": {s: int(sum(r["episodes"] for r in scene_rows if r["split"] == s)) for s in SPLITS},
+        "image_size": attrs.get("image_size"),
+        "feature_shape": json.loads(attrs["feature_shape"]) if "feature_shape" in attrs else None,
+        "backbone": json.loads(attrs["backbone"]) if "backbone" in attrs else None,
+        "build_config": json.loads(attrs["build_config"]) if "build_config" in attrs else None,
+        "scene_list": scene_rows,
+        "valid": not problems,
+        "problems": problems,
+    }
+
+
+def _check_scene(scene_id, g, dims, thr, success_distance, bfs_distances, p) -> dict:
+    for name in ("room_type", "split", "seed", "spec"):
+        if name not in g.attrs:
+            p.append(f"{scene_id}: attribute {name!r} missing")
+    split = str(g.attrs.get("split", "?"))
+    if split not in SPLITS:
+        p.append(f"{scene_id}: unknown split {split!r}")
+    s = int(g["states"].shape[0])
+    for name, (dtype, template) in schema.STATE_DATASETS.items():
+        if name not in g:
+            p.append(f"{scene_id}: dataset {name!r} missing")
+            continue
+        want = (s, *schema.resolve_shape(template, dims)) if dims else None
+        if want and g[name].shape != want:
+            p.append(f"{scene_id}: {name} has shape {g[name].shape}, expected {want}")
+        if np.dtype(g[name].dtype) != np.dtype(dtype):
+            p.append(f"{scene_id}: {name} has dtype {g[name].dtype}, expected {dtype}")
+    if p:
+        return {"scene_id": scene_id, "split": split, "room_type": str(g.attrs.get("room_type")),
+                "states": s, "episodes": 0, "targets": 0}
+    states = g["states"][()]
+    transitions = g["transitions"][()]
+    goal = g["goal"][()]
+    distance = g["distance"][()]
+    if transitions.shape != (s, NUM_MOVEMENT_ACTIONS) or transitions.min() < 0 or transitions.max() >= s:
+        p.append(f"{scene_id}: transitions point outside the scene")
+        return {"scene_id": scene_id, "split": split, "room_type": str(g.attrs["room_type"]),
+                "states": s, "episodes": 0, "targets": 0}
+    if not np.isin(states[:, 2], np.arange(0, 360, 45)).all() or not np.isin(states[:, 3], (0, 30)).all():
+        p.append(f"{scene_id}: rotations or horizons off the grid")
+    present = g["detections/present"][()]
+    boxes = g["detections/boxes"][()][present]
+    if len(boxes) and (boxes.min() < 0 or boxes.max() > 1 or (boxes[:, 2] < boxes[:, 0]).any()
+                       or (boxes[:, 3] < boxes[:, 1]).any()):
+        p.append(f"{scene_id}: detection boxes outside [0, 1] or inverted")
+    pixels = g["visibility/pixels"][()]
+    vis_distance = g["visibility/distance"][()]
+    derived_goal = (pixels >= thr) & (vis_distance <= success_distance)
+    if not np.array_equal(derived_goal, goal):
+        p.append(f"{scene_id}: goal disagrees with visibility in {int((derived_goal != goal).sum())} entries")
+    if not np.array_equal(distance == 1, goal):
+        p.append(f"{scene_id}: distance is 1 exactly at goal states is violated")
+    bfs = bfs_distances(transitions, goal)
+    if not np.array_equal(bfs, distance):
+        p.append(f"{scene_id}: distance disagrees with a BFS over transitions in {int((bfs != distance).sum())} entries")
+    n_ep = 0
+    if schema.EPISODES in g:
+        ep = g[schema.EPISODES][()]
+        n_ep = len(ep)
+        if n_ep:
+            ok = (ep[:, 0] >= 0) & (ep[:, 0] < s) & (ep[:, 1] >= 0) & (ep[:, 1] < NUM_CATEGORIES)
+            if not ok.all():
+                p.append(f"{scene_id}: episodes reference states or targets out of range")
+            else:
+                if not np.array_equal(distance[ep[:, 0], ep[:, 1]], ep[:, 2]) or (ep[:, 2] <= 1).any():
+                    p.append(f"{scene_id}: episode L_opt disagrees with distance")
+                if (states[ep[:, 0], 3] != 0).any():
+                    p.append(f"{scene_id}: an episode starts with horizon != 0")
+    elif split in ("val", "test"):
+        p.append(f"{scene_id}: a {split} scene without evaluation episodes")
+    return {"scene_id": scene_id, "split": split, "room_type": str(g.attrs["room_type"]), "states": s,
+            "episodes": n_ep, "targets": int(goal.any(axis=0).sum())}
+
+
+def format_summary(info: dict) -> str:
+    lines = [
+        f"{info['path']}: crgnav dataset, schema v{info['schema_version']}",
+        f"  {info['scenes']} scenes, {info['states']} states, image {info['image_size']} px, "
+        f"features {info['feature_shape']}, backbone {info['backbone']}",
+        "  splits: " + ", ".join(f"{k} {v}" for k, v in info["splits"].items()),
+        "  room types: " + ", ".join(f"{k} {v}" for k, v in sorted(info["room_types"].items())),
+        "  evaluation episodes: " + ", ".join(f"{k} {v}" for k, v in info["episodes"].items() if v),
+        f"  {'scene':<22}{'split':<7}{'states':>7}{'targets':>9}{'episodes':>10}",
+    ]
+    for r in info["scene_list"]:
+        lines.append(f"  {r['scene_id']:<22}{r['split']:<7}{r['states']:>7}{r['targets']:>9}{r['episodes']:>10}")
+    lines.append("  valid" if info["valid"] else f"  INVALID: {len(info['problems'])} problems")
+    lines += [f"    - {q}" for q in info["problems"]]
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", type=Path, help="dataset file (.h5)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+
+
+def run(args: argparse.Namespace) -> int:
+    info = inspect_file(args.file)
+    if args.json:
+        print(json.dumps({k: v for k, v in info.items() if k != "scene_list"} | {"scene_list": info["scene_list"]}))
+    else:
+        print(format_summary(info))
+    return 0 if info["valid"] else 1

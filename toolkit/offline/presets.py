@@ -1,0 +1,108 @@
+"""Dataset recipes: the JSON presets in ``datasets/presets/`` and the build config."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from toolkit.constants import ROOM_TYPES, SPLITS
+from toolkit.errors import CrgnavError
+
+PRESET_DIR = Path(__file__).resolve().parents[2] / "datasets" / "presets"
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything that decides a dataset's content (not how fast it is built)."""
+
+    preset: str = "smoke"
+    train_scenes: int = 1  # per room type
+    val_scenes: int = 1
+    test_scenes: int = 1
+    image_size: int = 96
+    size_scale: float = 0.6  # room size multiplier handed to the scene generator
+    episodes_per_scene: int = 25  # fixed evaluation episodes per val/test scene
+    backbone: str = "random"  # random | imagenet | path to a ResNet18 state dict
+    seed: int = 0
+    keep_images: bool = False
+    miss_prob: float = 0.0
+    box_jitter: float = 0.0
+    false_positive_rate: float = 0.0
+    room_types: tuple[str, ...] = field(default=ROOM_TYPES)
+
+    def scenes_per_split(self) -> dict[str, int]:
+        return {"train": self.train_scenes, "val": self.val_scenes, "test": self.test_scenes}
+
+    def validate(self) -> None:
+        counts = self.scenes_per_split()
+        if any(v < 0 for v in counts.values()) or sum(counts.values()) == 0:
+            raise CrgnavError(f"scene counts must be >= 0 and not all zero, got {counts}")
+        if not 32 <= self.image_size <= 512:
+            raise CrgnavError(f"image size must be between 32 and 512 pixels, got {self.image_size}")
+        if not 0.3 <= self.size_scale <= 2.0:
+            raise CrgnavError(f"size scale must be between 0.3 and 2.0, got {self.size_scale}")
+        if self.seed < 0:
+            raise CrgnavError(f"seed must be >= 0, got {self.seed}")
+        if self.episodes_per_scene < 1:
+            raise CrgnavError("episodes per scene must be >= 1")
+        unknown = set(self.room_types) - set(ROOM_TYPES)
+        if unknown:
+            raise CrgnavError(f"unknown room type {sorted(unknown)[0]!r}; choose from {', '.join(ROOM_TYPES)}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["room_types"] = list(self.room_types)
+        return d
+
+    def fingerprint(self) -> str:
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def available_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.json"))
+
+
+def load_preset(name: str) -> BuildConfig:
+    """A preset by name (``datasets/presets/NAME.json``) or by path to a JSON recipe."""
+    path = Path(name)
+    if not (path.suffix == ".json" and path.is_file()):
+        path = PRESET_DIR / f"{name}.json"
+    if not path.is_file():
+        raise CrgnavError(f"unknown preset {name!r}; choose from {', '.join(available_presets())} or a .json path")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CrgnavError(f"preset {path} is not valid JSON ({exc.msg})") from None
+    known = {f.name for f in fields(BuildConfig)}
+    raw.pop("description", None)
+    unknown = set(raw) - known
+    if unknown:
+        raise CrgnavError(f"preset {path} has unknown keys: {', '.join(sorted(unknown))}")
+    if "room_types" in raw:
+        raw["room_types"] = tuple(raw["room_types"])
+    return BuildConfig(preset=path.stem, **raw)
+
+
+def split_counts(total: int) -> tuple[int, int, int]:
+    """``--scenes-per-type N`` as train/val/test in the paper's 4:1:1 ratio (>= 1 each)."""
+    if total < 3:
+        raise CrgnavError(f"--scenes-per-type must be at least 3 (one per split), got {total}")
+    held_out = max(1, round(total / 6))
+    return total - 2 * held_out, held_out, held_out
+
+
+def scene_plan(cfg: BuildConfig) -> list[tuple[str, str, str, int]]:
+    """(scene_id, room_type, split, seed) for every scene, in a fixed order."""
+    import numpy as np
+
+    plan = []
+    for room_type in cfg.room_types:
+        for split in SPLITS:
+            for i in range(cfg.scenes_per_split()[split]):
+                ss = np.random.SeedSequence([cfg.seed, ROOM_TYPES.index(room_type), SPLITS.index(split), i])
+                seed = int(ss.generate_state(1, dtype=np.uint32)[0] % 1_000_000)
+                plan.append((f"{room_type}_{split}_{i:02d}", room_type, split, seed))
+    return plan

@@ -1,0 +1,117 @@
+"""The HDF5 contract between the builder and every reader (documented in docs/dataset.md).
+
+Every dataset name, dtype and shape lives here, so a change to the file format is one edit
+and one ``SCHEMA_VERSION`` bump. No pickled objects anywhere: attributes are numbers,
+strings or JSON strings, datasets are plain numeric arrays.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import h5py
+import numpy as np
+
+from toolkit.constants import NUM_CATEGORIES, NUM_MOVEMENT_ACTIONS
+
+FORMAT = "crgnav-offline"
+SCHEMA_VERSION = 1
+SCENES_GROUP = "scenes"
+COMPLETE_ATTR = "complete"  # set last: a scene group without it is ignored and rebuilt
+
+N = NUM_CATEGORIES
+# name -> (dtype, shape after the leading state axis S, where C/h/w/Ca/H/W come from file attrs)
+STATE_DATASETS: dict[str, tuple[str, tuple[str | int, ...]]] = {
+    "states": ("float32", (4,)),  # x, z (metres), rotation, horizon (degrees)
+    "transitions": ("int32", (NUM_MOVEMENT_ACTIONS,)),  # next local state per movement action
+    "goal": ("bool", (N,)),  # Done succeeds here for that category
+    "distance": ("int16", (N,)),  # optimal actions to success incl. Done; -1 unreachable
+    "features": ("float16", ("C", "h", "w")),  # backbone conv map (ResNet18 layer4)
+    "detections/boxes": ("float32", (N, 4)),  # x1, y1, x2, y2 normalized to [0, 1]
+    "detections/confidence": ("float32", (N,)),  # detector confidence, 0 when absent
+    "detections/depth": ("float32", (N,)),  # mean depth (m) inside the box, 0 when absent
+    "detections/present": ("bool", (N,)),  # the category is detected in this view
+    "detections/appearance": ("float16", (N, "Ca")),  # backbone map pooled inside the box
+    "visibility/pixels": ("int32", (N,)),  # ground-truth pixels of the chosen instance
+    "visibility/distance": ("float32", (N,)),  # nearest visible pixel (m); inf if unseen
+}
+OPTIONAL_STATE_DATASETS: dict[str, tuple[str, tuple[str | int, ...]]] = {
+    "rgb": ("uint8", ("H", "W", 3)),
+    "depth": ("float16", ("H", "W")),  # z-depth in metres
+}
+STRING_DATASETS = ("state_names",)  # (S,) utf-8: "x|z|rotation|horizon"
+EPISODES = "episodes"  # (E, 3) int32: start (local state), target category, L_opt; val/test only
+SCENE_ATTRS = ("room_type", "split", "seed", "spec", COMPLETE_ATTR)
+FILE_ATTRS = (
+    "format",
+    "schema_version",
+    "categories",
+    "actions",
+    "room_types",
+    "grid_size",
+    "rotations",
+    "horizons",
+    "image_size",
+    "camera_fov",
+    "camera_height",
+    "success_distance",
+    "min_target_pixel_fraction",
+    "agent_radius",
+    "feature_shape",
+    "appearance_dim",
+    "backbone",
+    "noise",
+    "build_config",
+    "config_fingerprint",
+    "generator_version",
+    "crgnav_version",
+)
+
+
+def resolve_shape(template: tuple[str | int, ...], dims: dict[str, int]) -> tuple[int, ...]:
+    return tuple(dims[t] if isinstance(t, str) else t for t in template)
+
+
+def file_dims(attrs: Any) -> dict[str, int]:
+    """The symbolic dimensions of the schema (C, h, w, Ca, H, W) from a file's attributes."""
+    c, h, w = (int(v) for v in json.loads(attrs["feature_shape"]))
+    size = int(attrs["image_size"])
+    return {"C": c, "h": h, "w": w, "Ca": int(attrs["appearance_dim"]), "H": size, "W": size}
+
+
+def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
+    """Chunk per state for images and maps; per block of states for small per-state rows."""
+    row_bytes = int(np.prod(shape[1:], dtype=np.int64)) if len(shape) > 1 else 1
+    rows = max(1, min(shape[0], (64 * 1024) // max(1, row_bytes * 4)))
+    return (rows, *shape[1:])
+
+
+def write_scene(
+    root: h5py.Group,
+    scene_id: str,
+    attrs: dict[str, Any],
+    arrays: dict[str, np.ndarray],
+    state_names: list[str],
+    episodes: np.ndarray | None,
+    compression: str = "gzip",
+) -> None:
+    """Write one scene group; the ``complete`` attribute is set last."""
+    group = root.require_group(SCENES_GROUP).create_group(scene_id)
+    for key, value in attrs.items():
+        group.attrs[key] = value
+    known = {**STATE_DATASETS, **OPTIONAL_STATE_DATASETS}
+    for name, array in arrays.items():
+        if name not in known:
+            raise KeyError(f"{name} is not part of the schema")
+        dtype, _ = known[name]
+        array = np.ascontiguousarray(array, dtype=dtype)
+        group.create_dataset(
+            name, data=array, chunks=_chunks(array.shape), compression=compression, shuffle=True
+        )
+    group.create_dataset(
+        "state_names", data=np.array(state_names, dtype=object), dtype=h5py.string_dtype("utf-8")
+    )
+    if episodes is not None:
+        group.create_dataset(EPISODES, data=np.asarray(episodes, dtype=np.int32).reshape(-1, 3))
+    group.attrs[COMPLETE_ATTR] = True

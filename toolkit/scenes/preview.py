@@ -1,0 +1,148 @@
+"""``toolkit preview-scene``: one PNG with a top-down map and four egocentric views of a room.
+
+The map shows the walls, the door, furniture footprints, every object labelled by category
+and the free grid cells (agent radius 0.2 m) as dots; the views are taken from free grid
+poses chosen to show as many objects as possible, marked on the map as numbered arrows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.constants import ROOM_TYPES, ROTATIONS
+from toolkit.errors import CrgnavError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--room-type", required=True, help=f"one of: {', '.join(ROOM_TYPES)}")
+    parser.add_argument("--seed", type=int, default=0, help="scene seed (>= 0)")
+    parser.add_argument("--out", default="preview.png", help="output PNG path")
+    parser.add_argument("--image-size", type=int, default=224, help="egocentric view size (px)")
+    parser.add_argument("--size-scale", type=float, default=1.0, help="room size multiplier")
+
+
+def choose_views(spec, world_small, free: np.ndarray, k: int = 4) -> list[tuple]:
+    """k poses (x, z, rotation, horizon) that together show many different objects."""
+    rng = np.random.default_rng(spec.seed)
+    idx = rng.choice(len(free), size=min(len(free), 48), replace=False)
+    cands = []
+    for i in idx:
+        x, z = (float(v) for v in free[i])
+        for rot in ROTATIONS:
+            for hz in (0, 30):
+                f = world_small.render(x, z, rot, hz)
+                ids, counts = np.unique(f.instance[f.instance >= 0], return_counts=True)
+                good = {int(a) for a, c in zip(ids, counts) if c >= 6}
+                cands.append(((x, z, rot, hz), good))
+    chosen, covered = [], set()
+    for _ in range(k):
+        best = max(cands, key=lambda c: (len(c[1] - covered), len(c[1])))
+        chosen.append(best[0])
+        covered |= best[1]
+        # Different headings make the four views show different parts of the room.
+        cands = [c for c in cands if c[0][2] != best[0][2]] or [c for c in cands if c is not best]
+    return chosen
+
+
+def render_preview(spec, image_size: int, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import FancyArrow, Rectangle
+
+    from toolkit.io import atomic_path
+    from toolkit.scenes.generator import free_positions
+    from toolkit.scenes.world import SceneWorld
+
+    free = free_positions(spec)
+    with SceneWorld(spec, 64) as small:
+        poses = choose_views(spec, small, free)
+    frames = []
+    with SceneWorld(spec, image_size) as world:
+        for pose in poses:
+            frames.append(world.render(*pose))
+
+    fig = plt.figure(figsize=(16, 8.2), dpi=110)
+    grid = fig.add_gridspec(2, 4, width_ratios=[1.25, 1.25, 1, 1])
+    ax = fig.add_subplot(grid[:, :2])
+    W, L = spec.width, spec.length
+    ax.add_patch(Rectangle((0, 0), W, L, facecolor=spec.style["floor_rgba"][:3], alpha=0.35,
+                           edgecolor="black", linewidth=4))
+    ax.scatter(free[:, 0], free[:, 1], s=9, c="#2e8b57", alpha=0.55, marker="s", linewidths=0,
+               label=f"free grid cells ({len(free)})", zorder=2)
+    d = spec.door
+    (dx, dz), hw = d["center"], d["width"] / 2
+    if d["wall"] in ("south", "north"):
+        ax.plot([dx - hw, dx + hw], [dz, dz], color="#d2691e", linewidth=7, zorder=5)
+    else:
+        ax.plot([dx, dx], [dz - hw, dz + hw], color="#d2691e", linewidth=7, zorder=5)
+    ax.text(dx, dz, "door", ha="center", va="center", fontsize=8, color="white", zorder=6,
+            fontweight="bold")
+    for f in spec.furniture:
+        if f.kind == "fridge_slot":
+            continue
+        x0, z0, x1, z1 = f.footprint
+        color = f.parts[0]["rgba"][:3] if f.parts else (0.5, 0.5, 0.5)
+        ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, facecolor=color, alpha=0.6,
+                               edgecolor="black", linewidth=1, hatch="//" if f.blocking else None,
+                               zorder=3))
+        ax.text((x0 + x1) / 2, (z0 + z1) / 2, f.kind.replace("_", " "), ha="center", va="center",
+                fontsize=7, color="#222222", style="italic", zorder=4)
+    for o in spec.objects:
+        x0, z0, x1, z1 = o.footprint
+        ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, facecolor=o.color, edgecolor="black",
+                               linewidth=0.8, zorder=6))
+        ax.annotate(f"{o.category} #{o.id}", (o.position[0], o.position[2]), fontsize=7.5,
+                    xytext=(4, 4), textcoords="offset points", zorder=8,
+                    bbox={"boxstyle": "round,pad=0.15", "fc": "white", "alpha": 0.8, "lw": 0})
+    for n, (x, z, rot, _) in enumerate(poses, 1):
+        r = math.radians(rot)
+        ax.add_patch(FancyArrow(x, z, 0.35 * math.sin(r), 0.35 * math.cos(r), width=0.05,
+                                color="#c00000", zorder=9))
+        ax.text(x - 0.12 * math.sin(r), z - 0.12 * math.cos(r), str(n), color="#c00000",
+                fontsize=10, fontweight="bold", ha="center", va="center", zorder=9)
+    ax.set_xlim(-0.3, W + 0.3)
+    ax.set_ylim(-0.3, L + 0.3)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
+    ax.set_title(f"{spec.scene_id}: {W:.2f} x {L:.2f} m, {len(spec.objects)} objects, "
+                 f"targets: {', '.join(spec.categories)}", fontsize=9, wrap=True)
+    from toolkit.constants import CATEGORIES
+
+    for n, (pose, frame) in enumerate(zip(poses, frames), 1):
+        a = fig.add_subplot(grid[(n - 1) // 2, 2 + (n - 1) % 2])
+        a.imshow(frame.rgb)
+        cats = sorted({CATEGORIES[c] for c in np.unique(frame.category) if c >= 0})
+        a.set_title(f"{n}: x={pose[0]:.2f} z={pose[1]:.2f} rot={pose[2]} hor={pose[3]}\n"
+                    + textwrap.fill(", ".join(cats), 60), fontsize=7)
+        a.axis("off")
+    fig.tight_layout()
+    with atomic_path(out, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    from toolkit.scenes.generator import generate_scene
+    from toolkit.scenes.spec import SceneConfig
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise CrgnavError(f"--out must end in .png, got {out}")
+    if not 16 <= args.image_size <= 1024:
+        raise CrgnavError(f"--image-size must be in [16, 1024], got {args.image_size}")
+    spec = generate_scene(args.room_type, args.seed, SceneConfig(size_scale=args.size_scale))
+    try:
+        render_preview(spec, args.image_size, out)
+    except OSError as exc:
+        raise CrgnavError(f"cannot write {out}: {exc.strerror or exc}") from None
+    print(f"wrote {out} ({spec.scene_id}, {len(spec.objects)} objects)")
+    return 0
