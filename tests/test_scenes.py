@@ -173,6 +173,22 @@ def test_depth_in_metres():
         assert abs(float(f.distance[32, 32]) - float(f.depth[32, 32])) < 0.05
 
 
+@pytest.mark.parametrize("room_type", ROOM_TYPES)
+def test_depth_is_finite_everywhere_near_walls(room_type):
+    """TinyRenderer gives NaN depth for big triangles reaching behind the camera: every pose
+    at the free cells nearest to the walls must render finite depth."""
+    spec = generate_scene(room_type, 1, SceneConfig(size_scale=0.6))
+    free = free_positions(spec)
+    edge = np.minimum.reduce([free[:, 0], free[:, 1], spec.width - free[:, 0], spec.length - free[:, 1]])
+    near = free[np.argsort(edge, kind="stable")[:6]]
+    with SceneWorld(spec, 48) as world:
+        for x, z in near:
+            for r in ROTATIONS:
+                for h in (0, 30):
+                    f = world.render(float(x), float(z), r, h)
+                    assert np.isfinite(f.depth).all(), (x, z, r, h)
+
+
 def test_rule_table_invariants():
     cats = [r.category for r in RULES]
     assert sorted(cats) == sorted(CATEGORIES) and len(set(cats)) == len(cats)

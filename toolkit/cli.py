@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("toolkit.evaluate", "score an agent on a split's fixed evaluation episodes"),
     "pretrain": ("pretrain.train", "supervised pretraining on Dijkstra expert trajectories"),
     "finetune": ("rl.train", "A3C fine-tuning over the offline graph"),
+    "quickstart": ("toolkit.quickstart", "the whole pipeline on a preset: build, pretrain, finetune, evaluate, figures"),
+    "visualize": ("toolkit.visualize", "figures: adjacency, attention, region maps, trajectories, curves"),
 }
 
 

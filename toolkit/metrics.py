@@ -153,3 +153,22 @@ def format_table(aggregate: dict, title: str | None = None) -> str:
     out.append(f"SR in %, SPL in [0, 1]; (std over {runs} run{'s' if runs != 1 else ''}); "
                "Episodes: all (L_opt>=5)")
     return "\n".join(out)
+
+
+def format_comparison(rows: list[tuple[str, dict]], title: str | None = None, extra: str = "") -> str:
+    """The paper's method-comparison table (Table 1): one row per method, overall metrics.
+
+    ``rows`` are (method name, aggregate from :func:`aggregate_runs`). Markdown, so it reads
+    in a terminal and renders in ``docs/results.md``.
+    """
+    out = [f"**{title}**", ""] if title else []
+    out += ["| Method | Episodes | SR (ALL) | SPL (ALL) | SR (L_opt>=5) | SPL (L_opt>=5) |",
+            "|---|---|---|---|---|---|"]
+    for name, agg in rows:
+        m = agg["overall"]
+        out.append(f"| {name} | {m['episodes']} ({m['episodes_l5']}) | {_cell(m['sr'], m['sr_std'], True)} | "
+                   f"{_cell(m['spl'], m['spl_std'], False)} | {_cell(m['sr_l5'], m['sr_l5_std'], True)} | "
+                   f"{_cell(m['spl_l5'], m['spl_l5_std'], False)} |")
+    out.append("")
+    out.append("SR in %, SPL in [0, 1], standard deviation over runs in parentheses." + (f" {extra}" if extra else ""))
+    return "\n".join(out)

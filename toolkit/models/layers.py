@@ -35,8 +35,13 @@ class MultiHeadAttention(nn.Module):
         m, lq, d = query.shape
         lk = memory.shape[1]
         h, dh = self.heads, d // self.heads
-        q = self.q(query).view(m, lq, h, dh).transpose(1, 2)  # (M, h, Lq, dh)
-        k, v = self.kv(memory).view(m, lk, 2, h, dh).permute(2, 0, 3, 1, 4)  # 2 x (M, h, Lk, dh)
+        if query is memory:  # self-attention: one fused QKV product
+            weight = torch.cat([self.q.weight, self.kv.weight])
+            bias = torch.cat([self.q.bias, self.kv.bias])
+            q, k, v = F.linear(query, weight, bias).view(m, lq, 3, h, dh).permute(2, 0, 3, 1, 4)
+        else:
+            q = self.q(query).view(m, lq, h, dh).transpose(1, 2)  # (M, h, Lq, dh)
+            k, v = self.kv(memory).view(m, lk, 2, h, dh).permute(2, 0, 3, 1, 4)  # 2 x (M, h, Lk, dh)
         mask = None
         if key_mask is not None:
             mask = key_mask[:, None, None, :]  # (M, 1, 1, Lk), True = attend
@@ -58,6 +63,31 @@ class MultiHeadAttention(nn.Module):
                 out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (M, h, Lq, dh)
         out = out.transpose(1, 2).reshape(m, lq, d)
         return self.out(out), weights
+
+    def single_query(
+        self, query: Tensor, memory: Tensor, key_mask: Tensor, need_weights: bool = False
+    ) -> tuple[Tensor, Tensor | None]:
+        """The same attention for one query per row, query (M, d) over memory (M, Lk, d), with
+        the key and value projections folded onto the query side (exact algebra):
+        q_h . (Wk_h m + bk_h) = (Wk_h^T q_h) . m + const (the constant cancels in the softmax),
+        and sum_j a_j (Wv_h m_j + bv_h) = Wv_h (sum_j a_j m_j) + bv_h (the weights sum to 1).
+        Projects M queries instead of M * Lk keys and values. Returns (M, d) and, when asked,
+        the weights (M, heads, Lk).
+        """
+        m, d = query.shape
+        h, dh = self.heads, d // self.heads
+        wk, wv = self.kv.weight.view(2, h, dh, d).unbind(0)  # (h, dh, d) each
+        q = self.q(query).view(m, h, dh).transpose(0, 1)  # (h, M, dh)
+        qk = torch.bmm(q, wk.to(q.dtype)).transpose(0, 1)  # (M, h, d)
+        with torch.autocast(query.device.type, enabled=False):  # attention itself in fp32
+            scores = torch.bmm(qk.float(), memory.float().transpose(1, 2)) * (1.0 / math.sqrt(dh))  # (M, h, Lk)
+            scores = scores.masked_fill(~key_mask[:, None, :], float("-inf"))
+            weights = scores.softmax(-1)
+            ctx = torch.bmm(weights, memory.float())  # (M, h, d)
+        ctx = ctx.transpose(0, 1).to(q.dtype)  # (h, M, d)
+        val = torch.baddbmm(self.kv.bias[d:].view(h, 1, dh).to(q.dtype), ctx, wv.transpose(1, 2).to(q.dtype))
+        out = val.transpose(0, 1).reshape(m, d)  # (M, d)
+        return self.out(out), (weights if need_weights else None)
 
 
 class SDGCN(nn.Module):
@@ -115,16 +145,28 @@ class StackedLSTM(nn.Module):
             nn.init.zeros_(lin.bias)
             lin.bias.data[hidden : 2 * hidden] = 1.0  # forget-gate bias
 
-    def forward(self, x: Tensor, state: tuple[Tensor, Tensor]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        hs, cs = list(state[0].unbind(0)), list(state[1].unbind(0))
+    def forward(
+        self, x: Tensor, state: tuple[Tensor, Tensor] | None
+    ) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """``state`` None is the zero state; its first step then skips the recurrent products
+        (h = c = 0: exactly the same numbers, less work)."""
+        layers = len(self.hh)
+        if state is None:
+            hs, cs = [None] * layers, [None] * layers
+        else:
+            hs, cs = list(state[0].unbind(0)), list(state[1].unbind(0))
         xin = self.ih[0](x)  # (B, T, 4H)
         outs = []
         for t in range(x.shape[1]):
             inp = None
-            for layer in range(len(self.hh)):
+            for layer in range(layers):
                 pre = xin[:, t] if layer == 0 else self.ih[layer](inp)
-                i, f, g, o = (pre + self.hh[layer](hs[layer])).float().chunk(4, -1)
-                c = torch.sigmoid(f) * cs[layer] + torch.sigmoid(i) * torch.tanh(g)
+                if hs[layer] is not None:
+                    pre = pre + self.hh[layer](hs[layer])
+                i, f, g, o = pre.float().chunk(4, -1)
+                c = torch.sigmoid(i) * torch.tanh(g)
+                if cs[layer] is not None:
+                    c = torch.sigmoid(f) * cs[layer] + c
                 inp = torch.sigmoid(o) * torch.tanh(c)
                 hs[layer], cs[layer] = inp, c
             outs.append(inp)

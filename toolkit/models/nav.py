@@ -172,7 +172,7 @@ class SpatialLayer(nn.Module):
 
     def forward(self, q: Tensor, memory: Tensor, key_mask: Tensor, adj: Tensor | None, need: bool):
         b, t, n, d = q.shape  # q (B, T, N, d); memory (B*T*N, L, d); key_mask (B*T*N, L)
-        a, w = self.attn(q.reshape(b * t * n, 1, d), memory, key_mask, need)
+        a, w = self.attn.single_query(q.reshape(b * t * n, d), memory, key_mask, need)
         q = self.norm1(q + a.view(b, t, n, d))
         q = self.norm2(q + self.gcn(q, adj))
         return q, w
@@ -344,7 +344,7 @@ class PolicyNet(nn.Module):
         self.actor = nn.Linear(cfg.hidden, NUM_ACTIONS)
         self.critic = nn.Linear(cfg.hidden, 1)
 
-    def forward(self, rep: Tensor, prev_action: Tensor, target: Tensor, state: tuple[Tensor, Tensor]):
+    def forward(self, rep: Tensor, prev_action: Tensor, target: Tensor, state: tuple[Tensor, Tensor] | None):
         tgt = self.target_embedding(target)[:, None].expand(-1, rep.shape[1], -1)
         x = torch.cat([rep, self.action_embedding(prev_action), tgt], -1)  # (B, T, In)
         out, state = self.lstm(x, state)  # (B, T, H)
@@ -410,8 +410,9 @@ class NavModel(nn.Module):
         self, rep: Tensor, prev_action: Tensor, target: Tensor, state: tuple[Tensor, Tensor] | None = None
     ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
         """Logits (B, T, 6), value (B, T), new (h, c). ``prev_action`` (B, T): 6 = none."""
-        if state is None:
+        if state is None and rep.shape[1] == 0:
             state = self.initial_state(rep.shape[0])
+        # state None reaches the LSTM as the zero state (its first recurrent product is skipped)
         with self._precision(rep.device):
             logits, value, state = self.policy_net(rep, prev_action, target, state)
         return logits.float(), value.float(), (state[0].float(), state[1].float())

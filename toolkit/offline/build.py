@@ -352,10 +352,7 @@ def _assemble_from(out: Path, cfg: BuildConfig, backbone, parts: dict[str, Path]
 
 def _run(todo, cfg, parts_dir, workers):
     jobs = [(t, cfg, str(parts_dir)) for t in todo]
-    if workers <= 1:
-        import torch
-
-        torch.set_num_threads(max(1, os.cpu_count() or 1))
+    if workers <= 1:  # in-process, with torch's own thread count
         return map(_build_one, jobs), None
     import multiprocessing as mp
 

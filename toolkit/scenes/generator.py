@@ -48,7 +48,7 @@ from toolkit.scenes.appearance import (
 from toolkit.scenes.rules import RULES
 from toolkit.scenes.spec import Furniture, ObjectInstance, SceneConfig, SceneSpec
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"  # 1.1: tiled boxes, no NaN depth from TinyRenderer
 WALL_HEIGHT = 2.6
 WALLS = ("south", "east", "north", "west")  # z=0, x=W, z=L, x=0
 WALL_YAW = {"south": 0, "east": 270, "north": 180, "west": 90}  # facing into the room

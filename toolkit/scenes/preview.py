@@ -3,6 +3,7 @@
 The map shows the walls, the door, furniture footprints, every object labelled by category
 and the free grid cells (agent radius 0.2 m) as dots; the views are taken from free grid
 poses chosen to show as many objects as possible, marked on the map as numbered arrows.
+:func:`draw_topdown` draws the map on any matplotlib axis (``toolkit visualize`` reuses it).
 """
 
 from __future__ import annotations
@@ -49,12 +50,70 @@ def choose_views(spec, world_small, free: np.ndarray, k: int = 4) -> list[tuple]
     return chosen
 
 
+def draw_topdown(ax, spec, free: np.ndarray | None = None, *, free_label: str | None = "free grid cells",
+                 object_labels: bool | str = True, furniture_labels: bool = True,
+                 highlight: set[str] | frozenset[str] = frozenset(), fontsize: float = 7.5,
+                 margin: float = 0.3) -> None:
+    """Draw ``spec`` seen from above on a matplotlib axis (x right, z up, metres).
+
+    Walls (the room outline), the door, furniture footprints (hatched when they block the
+    agent) and every object coloured by its own colour; ``free`` (P, 2) x, z positions are
+    drawn as green squares. ``object_labels``: True labels every object "Category #id",
+    "highlight" only those of the ``highlight`` categories, False none. Objects of a
+    ``highlight`` category get a thick blue outline (the paper's target boxes).
+    """
+    from matplotlib.patches import Rectangle
+
+    W, L = spec.width, spec.length
+    ax.add_patch(Rectangle((0, 0), W, L, facecolor=spec.style["floor_rgba"][:3], alpha=0.35,
+                           edgecolor="black", linewidth=4))
+    if free is not None and len(free):
+        ax.scatter(free[:, 0], free[:, 1], s=9, c="#2e8b57", alpha=0.55, marker="s", linewidths=0,
+                   label=free_label, zorder=2)
+    d = spec.door
+    (dx, dz), hw = d["center"], d["width"] / 2
+    if d["wall"] in ("south", "north"):
+        ax.plot([dx - hw, dx + hw], [dz, dz], color="#d2691e", linewidth=7, zorder=5)
+    else:
+        ax.plot([dx, dx], [dz - hw, dz + hw], color="#d2691e", linewidth=7, zorder=5)
+    ax.text(dx, dz, "door", ha="center", va="center", fontsize=fontsize * 8 / 7.5, color="white",
+            zorder=6, fontweight="bold")
+    for f in spec.furniture:
+        if f.kind == "fridge_slot":
+            continue
+        x0, z0, x1, z1 = f.footprint
+        color = f.parts[0]["rgba"][:3] if f.parts else (0.5, 0.5, 0.5)
+        ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, facecolor=color, alpha=0.6,
+                               edgecolor="black", linewidth=1, hatch="//" if f.blocking else None,
+                               zorder=3))
+        if furniture_labels:
+            ax.text((x0 + x1) / 2, (z0 + z1) / 2, f.kind.replace("_", " "), ha="center", va="center",
+                    fontsize=fontsize * 7 / 7.5, color="#222222", style="italic", zorder=4)
+    for o in spec.objects:
+        x0, z0, x1, z1 = o.footprint
+        target = o.category in highlight
+        ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, facecolor=o.color,
+                               edgecolor="#0050ff" if target else "black",
+                               linewidth=2.5 if target else 0.8, zorder=7 if target else 6))
+        if object_labels is True or (object_labels == "highlight" and target):
+            ax.annotate(f"{o.category} #{o.id}", (o.position[0], o.position[2]), fontsize=fontsize,
+                        xytext=(4, 4), textcoords="offset points", zorder=8,
+                        color="#0030c0" if target else "black",
+                        fontweight="bold" if target else "normal",
+                        bbox={"boxstyle": "round,pad=0.15", "fc": "white", "alpha": 0.8, "lw": 0})
+    ax.set_xlim(-margin, W + margin)
+    ax.set_ylim(-margin, L + margin)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+
+
 def render_preview(spec, image_size: int, out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import FancyArrow, Rectangle
+    from matplotlib.patches import FancyArrow
 
     from toolkit.io import atomic_path
     from toolkit.scenes.generator import free_positions
@@ -72,46 +131,13 @@ def render_preview(spec, image_size: int, out: Path) -> None:
     grid = fig.add_gridspec(2, 4, width_ratios=[1.25, 1.25, 1, 1])
     ax = fig.add_subplot(grid[:, :2])
     W, L = spec.width, spec.length
-    ax.add_patch(Rectangle((0, 0), W, L, facecolor=spec.style["floor_rgba"][:3], alpha=0.35,
-                           edgecolor="black", linewidth=4))
-    ax.scatter(free[:, 0], free[:, 1], s=9, c="#2e8b57", alpha=0.55, marker="s", linewidths=0,
-               label=f"free grid cells ({len(free)})", zorder=2)
-    d = spec.door
-    (dx, dz), hw = d["center"], d["width"] / 2
-    if d["wall"] in ("south", "north"):
-        ax.plot([dx - hw, dx + hw], [dz, dz], color="#d2691e", linewidth=7, zorder=5)
-    else:
-        ax.plot([dx, dx], [dz - hw, dz + hw], color="#d2691e", linewidth=7, zorder=5)
-    ax.text(dx, dz, "door", ha="center", va="center", fontsize=8, color="white", zorder=6,
-            fontweight="bold")
-    for f in spec.furniture:
-        if f.kind == "fridge_slot":
-            continue
-        x0, z0, x1, z1 = f.footprint
-        color = f.parts[0]["rgba"][:3] if f.parts else (0.5, 0.5, 0.5)
-        ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, facecolor=color, alpha=0.6,
-                               edgecolor="black", linewidth=1, hatch="//" if f.blocking else None,
-                               zorder=3))
-        ax.text((x0 + x1) / 2, (z0 + z1) / 2, f.kind.replace("_", " "), ha="center", va="center",
-                fontsize=7, color="#222222", style="italic", zorder=4)
-    for o in spec.objects:
-        x0, z0, x1, z1 = o.footprint
-        ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, facecolor=o.color, edgecolor="black",
-                               linewidth=0.8, zorder=6))
-        ax.annotate(f"{o.category} #{o.id}", (o.position[0], o.position[2]), fontsize=7.5,
-                    xytext=(4, 4), textcoords="offset points", zorder=8,
-                    bbox={"boxstyle": "round,pad=0.15", "fc": "white", "alpha": 0.8, "lw": 0})
+    draw_topdown(ax, spec, free, free_label=f"free grid cells ({len(free)})")
     for n, (x, z, rot, _) in enumerate(poses, 1):
         r = math.radians(rot)
         ax.add_patch(FancyArrow(x, z, 0.35 * math.sin(r), 0.35 * math.cos(r), width=0.05,
                                 color="#c00000", zorder=9))
         ax.text(x - 0.12 * math.sin(r), z - 0.12 * math.cos(r), str(n), color="#c00000",
                 fontsize=10, fontweight="bold", ha="center", va="center", zorder=9)
-    ax.set_xlim(-0.3, W + 0.3)
-    ax.set_ylim(-0.3, L + 0.3)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
     ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
     ax.set_title(f"{spec.scene_id}: {W:.2f} x {L:.2f} m, {len(spec.objects)} objects, "
                  f"targets: {', '.join(spec.categories)}", fontsize=9, wrap=True)

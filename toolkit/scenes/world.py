@@ -17,6 +17,7 @@ from toolkit.scenes.spec import SceneSpec
 
 NEAR = 0.05  # metres
 FAR = 30.0
+TILE = 0.3  # metres: the largest box edge handed to the renderer
 
 
 @dataclass
@@ -28,6 +29,19 @@ class Frame:
     distance: np.ndarray  # (H, W) float32 Euclidean camera -> surface distance (m)
     instance: np.ndarray  # (H, W) int32 ObjectInstance.id, -1 for walls/floor/furniture
     category: np.ndarray  # (H, W) int16 constants.CATEGORY_INDEX, -1 for none
+
+
+def _tiles(part: dict) -> list[dict]:
+    """Split a box part into a grid of boxes no larger than ``TILE`` on any axis."""
+    half = np.asarray(part["half"], dtype=np.float64)
+    center = np.asarray(part["center"], dtype=np.float64)
+    counts = np.maximum(1, np.ceil(2 * half / TILE)).astype(int)
+    size = 2 * half / counts
+    tiles = []
+    for idx in np.ndindex(*counts):
+        c = center - half + size * (np.asarray(idx) + 0.5)
+        tiles.append({**part, "center": c.tolist(), "half": (size / 2).tolist()})
+    return tiles
 
 
 def camera_vectors(rotation: float, horizon: float) -> tuple[np.ndarray, np.ndarray]:
@@ -60,9 +74,9 @@ class SceneWorld:
                 self._add_part(part)
         for obj in spec.objects:
             for part in obj.parts:
-                uid = self._add_part(part)
-                body_instance[uid] = obj.id
-                body_category[uid] = CATEGORY_INDEX[obj.category]
+                for uid in self._add_part(part):
+                    body_instance[uid] = obj.id
+                    body_category[uid] = CATEGORY_INDEX[obj.category]
         n = p.getNumBodies(physicsClientId=self.client) + 2
         # Index with segmentation + 1 so the background (-1) maps to slot 0.
         self._instance_lut = np.full(n, -1, dtype=np.int32)
@@ -79,7 +93,15 @@ class SceneWorld:
         self._ray_scale = np.sqrt(1 + u**2 + v**2).astype(np.float32)
         self._light = [float(a) for a in spec.style["light_direction"]]
 
-    def _add_part(self, part: dict) -> int:
+    def _add_part(self, part: dict) -> list[int]:
+        """Create a part's bodies. Boxes larger than ``TILE`` are split into tiles: TinyRenderer
+        does not clip triangles at the near plane, so a wall triangle reaching behind the
+        camera gets NaN depth (and breaks the depth test); small tiles avoid that."""
+        if part["shape"] == "box" and max(part["half"]) > TILE / 2:
+            return [uid for tile in _tiles(part) for uid in self._add_part(tile)]
+        return [self._add_single(part)]
+
+    def _add_single(self, part: dict) -> int:
         p, cid = self._p, self.client
         shape = part["shape"]
         if shape == "box":

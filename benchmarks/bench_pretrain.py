@@ -1,0 +1,101 @@
+"""Pretraining throughput: training samples/s, batch assembly included.
+
+One sample = one window of L frames -> one action label. A timed step is what
+``pretrain.train`` does per batch: fancy-index the windows, ``gather`` the observations from
+the in-memory arrays, forward (represent + action head), cross-entropy, backward, clip, Adam.
+
+    python benchmarks/bench_pretrain.py --dataset /tmp/smoke.h5 [--threads 2]
+    python benchmarks/bench_pretrain.py            # synthetic arrays of the smoke dims
+
+Without ``--dataset`` it uses a synthetic in-memory dataset of the smoke preset's dimensions
+(features 512 x 3 x 3, appearance 256). Each figure is the best of ``--repeats`` rounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pretrain.train import batch_logits
+from toolkit.constants import NUM_ACTIONS, NUM_CATEGORIES
+from toolkit.models import ModelConfig, build_model
+
+
+def synthetic_dataset(states: int = 3000, feature_shape=(512, 3, 3), appearance: int = 256):
+    rng = np.random.default_rng(0)
+    present = rng.random((states, NUM_CATEGORIES)) < 0.2
+    return SimpleNamespace(
+        feature_shape=feature_shape, appearance_dim=appearance,
+        features=rng.random((states, *feature_shape), dtype=np.float32).astype(np.float16),
+        nodes=rng.random((states, NUM_CATEGORIES, 7), dtype=np.float32),
+        appearance=rng.random((states, NUM_CATEGORIES, appearance), dtype=np.float32).astype(np.float16),
+        present=present,
+    )
+
+
+def measure(dataset, cfg: ModelConfig, batch: int, steps: int, repeats: int) -> tuple[float, float]:
+    """(train samples/s, share of the time spent gathering)."""
+    from toolkit.models.inputs import gather
+
+    model = build_model(cfg, seed=0)
+    params = [p for n, p in model.named_parameters() if not n.startswith("policy_net.")]
+    opt = torch.optim.Adam(params, lr=1e-3)
+    rng = np.random.default_rng(0)
+    n = dataset.features.shape[0]
+    windows = rng.integers(-1, n, size=(steps * batch, cfg.seq_len))
+    targets = rng.integers(0, NUM_CATEGORIES, size=steps * batch)
+    labels = torch.from_numpy(rng.integers(0, NUM_ACTIONS, size=steps * batch))
+
+    def step(i: int) -> None:
+        mb = slice(i * batch, (i + 1) * batch)
+        loss = F.cross_entropy(batch_logits(model, dataset, windows[mb], targets[mb]), labels[mb])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+
+    step(0)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for i in range(steps):
+            step(i)
+        best = min(best, time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        gather(dataset, windows[i * batch : (i + 1) * batch], targets[i * batch : (i + 1) * batch])
+    gather_time = time.perf_counter() - t0
+    return steps * batch / best, gather_time / best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", default=None, help="a dataset file (default: synthetic, smoke dims)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=10, help="optimizer steps per timed round")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.dataset:
+        from toolkit.offline.dataset import open_dataset
+
+        dataset, source = open_dataset(args.dataset, splits=("train",)), args.dataset
+    else:
+        dataset, source = synthetic_dataset(), "synthetic (smoke dims)"
+    rows = [("CRG-TSR auto", {}), ("CRG-TSR fp32", {"precision": "fp32"}), ("Baseline auto", {"variant": "baseline"})]
+    print(f"{source}: threads={args.threads} batch={args.batch} features={tuple(dataset.feature_shape)}")
+    print(f"{'model':<16}{'train samples/s':>16}{'gather share':>14}")
+    for name, overrides in rows:
+        cfg = ModelConfig.for_dataset(dataset, **overrides)
+        sps, share = measure(dataset, cfg, args.batch, args.steps, args.repeats)
+        print(f"{name:<16}{sps:>16.0f}{share:>13.0%}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,211 @@
+"""Pretraining: expert labels, windows, train/val separation, checkpoints, resume, BC agent, CLI."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from pretrain.train import PretrainConfig, batch_logits, pretrain, validate
+from pretrain.trajectories import make_samples
+from toolkit.cli import main
+from toolkit.constants import DONE, NUM_MOVEMENT_ACTIONS, TRAIN_MAX_STEPS
+from toolkit.io import load_torch
+from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+from toolkit.models.inputs import gather, window_ids
+
+TINY = ["--seq-len", "2", "--layers", "1", "--heads", "2", "--batch-size", "16", "--threads", "2",
+        "--no-progress"]
+
+
+def tiny_config(dataset, out, **kw) -> PretrainConfig:
+    base = dict(dataset=str(dataset), out=str(out), seq_len=2, layers=1, heads=2, episodes=12,
+                val_episodes=6, epochs=1, batch_size=16, threads=2)
+    base.update(kw)
+    return PretrainConfig(**base)
+
+
+# ---------------------------------------------------------------------- trajectories
+@pytest.mark.parametrize("kind", ["expert", "random"])
+def test_labels_follow_the_distances(synthetic, kind):
+    s = make_samples(synthetic, "train", 30, 4, seed=[1, 0], kind=kind)
+    d = synthetic.distance[s.states, s.targets].astype(int)
+    assert (d >= 1).all()
+    done = s.labels == DONE
+    np.testing.assert_array_equal(done, synthetic.goal[s.states, s.targets])  # Done exactly at goals
+    moving = ~done
+    nxt = synthetic.transitions[s.states[moving], s.labels[moving]]
+    np.testing.assert_array_equal(synthetic.distance[nxt, s.targets[moving]], d[moving] - 1)
+    for a in range(NUM_MOVEMENT_ACTIONS):  # ties go to the lowest action index
+        lower = moving & (s.labels > a)
+        nd = synthetic.distance[synthetic.transitions[s.states[lower], a], s.targets[lower]]
+        assert not ((nd == d[lower] - 1) & (nd >= 1)).any()
+
+
+def test_expert_trajectories_are_optimal_paths(synthetic):
+    s = make_samples(synthetic, "train", 25, 3, seed=[2, 0])
+    for e in np.unique(s.episode):
+        rows = np.flatnonzero(s.episode == e)
+        start = s.states[rows[0]]
+        assert len(rows) == synthetic.distance[start, s.targets[rows[0]]]  # L_opt samples, Done last
+        assert s.labels[rows[-1]] == DONE and (s.labels[rows[:-1]] != DONE).all()
+        assert synthetic.states[start, 3] == 0 and not synthetic.goal[start, s.targets[rows[0]]]
+
+
+def test_random_walks_end_at_a_goal_or_the_step_limit(synthetic):
+    s = make_samples(synthetic, "train", 20, 4, seed=[3, 0], kind="random")
+    lengths = np.bincount(s.episode)
+    assert lengths.max() <= TRAIN_MAX_STEPS
+    for e in np.unique(s.episode):
+        rows = np.flatnonzero(s.episode == e)
+        assert s.labels[rows[-1]] == DONE or len(rows) == TRAIN_MAX_STEPS
+        # consecutive windows are consecutive states of one walk
+        np.testing.assert_array_equal(s.windows[rows[1:], -2], s.states[rows[:-1]])
+
+
+def test_windows_pad_at_episode_starts(synthetic):
+    length = 4
+    s = make_samples(synthetic, "train", 15, length, seed=[4, 0])
+    for e in np.unique(s.episode):
+        rows = np.flatnonzero(s.episode == e)
+        path = s.states[rows]
+        for k, r in enumerate(rows):
+            np.testing.assert_array_equal(s.windows[r], window_ids(path[: k + 1], length))
+        np.testing.assert_array_equal(s.windows[rows[0]], [-1] * (length - 1) + [path[0]])
+    obs = gather(synthetic, s.windows[:8], s.targets[:8])
+    np.testing.assert_array_equal(obs.valid.numpy(), s.windows[:8] >= 0)
+    assert not obs.valid[0, :-1].any() and obs.valid[0, -1]
+    assert (obs.features[~obs.valid] == 0).all() and not obs.present[~obs.valid].any()
+
+
+def test_train_and_val_samples_never_mix(synthetic):
+    split_of = np.array([sc.split for sc in synthetic.scenes])
+    for split in ("train", "val"):
+        s = make_samples(synthetic, split, 40, 4, seed=[5, 0], kind="random")
+        ids = s.windows[s.windows >= 0]
+        assert (split_of[synthetic.scene_of_state[ids]] == split).all()
+        assert len(set(synthetic.scene_of_state[s.states].tolist())) == len(synthetic.scene_indices(split))
+
+
+def test_samples_are_seeded(synthetic):
+    a = make_samples(synthetic, "train", 20, 4, seed=[6, 0], kind="random")
+    b = make_samples(synthetic, "train", 20, 4, seed=[6, 0], kind="random")
+    c = make_samples(synthetic, "train", 20, 4, seed=[7, 0], kind="random")
+    assert a.digest() == b.digest() != c.digest()
+
+
+# ---------------------------------------------------------------------- training
+@pytest.fixture(scope="module")
+def run_dir(synthetic_dataset, tmp_path_factory):
+    """A finished 2-epoch tiny run on the synthetic dataset."""
+    out = tmp_path_factory.mktemp("pretrain") / "run"
+    results = pretrain(tiny_config(synthetic_dataset, out, epochs=2), progress=False)
+    return out, results
+
+
+def test_run_writes_log_checkpoints_and_results(run_dir):
+    out, results = run_dir
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2]
+    assert set(log[0]) >= {"epoch", "train_loss", "val_loss", "val_accuracy", "lr", "seconds"}
+    assert log[1]["lr"] < log[0]["lr"]  # decaying
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["final"] == log[-1] and saved["best"]["val_accuracy"] == max(r["val_accuracy"] for r in log)
+    for name in ("last.pt", "best.pt"):
+        ckpt = load_torch(out / name)  # weights_only=True
+        assert ckpt["kind"] == "pretrain" and ckpt["pretrain_config"]["seq_len"] == 2
+        assert isinstance(ckpt["torch_rng_state"], torch.Tensor)
+    assert load_torch(out / "last.pt")["epoch"] == 2
+
+
+def test_checkpoint_round_trip(run_dir, synthetic, tmp_path):
+    out, results = run_dir
+    ckpt = load_checkpoint(out / "last.pt", kind="pretrain")
+    model = model_from_checkpoint(ckpt, synthetic)
+    val = make_samples(synthetic, "val", 6, 2, [0, 1])  # the run's validation samples
+    _, acc = validate(model, synthetic, val, 16)
+    assert acc == pytest.approx(results["final"]["val_accuracy"], abs=1e-5)
+    save_checkpoint(tmp_path / "again.pt", "pretrain", model, synthetic)
+    again = model_from_checkpoint(load_checkpoint(tmp_path / "again.pt"), synthetic).eval()
+    with torch.inference_mode():
+        a = batch_logits(model.eval(), synthetic, val.windows, val.targets)
+        b = batch_logits(again, synthetic, val.windows, val.targets)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_resume_equals_uninterrupted(run_dir, synthetic_dataset, tmp_path):
+    out, _ = run_dir
+    cfg = tiny_config(synthetic_dataset, tmp_path / "r", epochs=2)
+    assert pretrain(cfg, progress=False, stop_after=1)["interrupted_after"] == 1
+    assert load_torch(tmp_path / "r" / "last.pt")["epoch"] == 1
+    pretrain(replace(cfg, resume=True), progress=False)
+    whole = load_torch(out / "last.pt")["model_state"]
+    resumed = load_torch(tmp_path / "r" / "last.pt")["model_state"]
+    assert whole.keys() == resumed.keys()
+    for k in whole:
+        torch.testing.assert_close(whole[k], resumed[k], rtol=0, atol=0, msg=k)
+    log = (tmp_path / "r" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(r)["epoch"] for r in log] == [1, 2]
+
+
+def test_bc_agent_evaluates(run_dir, synthetic_dataset, capsys):
+    from toolkit.evaluate import evaluate_agent
+
+    out, _ = run_dir
+    result = evaluate_agent(synthetic_dataset, "val", str(out / "best.pt"), episodes_limit=4)
+    assert 0.0 <= result["overall"]["sr"] <= 100.0
+    assert main(["evaluate", "--dataset", str(synthetic_dataset), "--split", "val",
+                 "--agent", str(out / "best.pt"), "--episodes-limit", "4", "--seed", "3"]) == 0
+    assert "overall" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------- bad input
+def _one_error_line(capsys, needle: str) -> None:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("toolkit pretrain: error:") and needle in err[0], err
+
+
+@pytest.mark.parametrize("missing", ["train", "val"])
+def test_dataset_without_a_split_is_refused(missing, tmp_path, capsys):
+    from synthetic import SCENES, write_synthetic_dataset
+
+    path = write_synthetic_dataset(tmp_path / "d.h5", scenes=[s for s in SCENES if s[2] != missing])
+    assert main(["pretrain", "--dataset", str(path), "--out", str(tmp_path / "o"), *TINY]) == 2
+    _one_error_line(capsys, f"no {missing} scenes")
+
+
+def test_resume_refuses_another_model_config(run_dir, capsys):
+    out, results = run_dir
+    d = results["pretrain_config"]["dataset"]
+    args = ["pretrain", "--dataset", d, "--out", str(out), "--resume", "--episodes", "12",
+            "--val-episodes", "6", "--epochs", "2", *TINY]
+    assert main([*args, "--model", "baseline"]) == 2
+    _one_error_line(capsys, "different model config")
+    assert main([*args, "--seed", "9"]) == 2
+    _one_error_line(capsys, "different training options")
+
+
+def test_existing_run_and_missing_resume_are_refused(run_dir, synthetic_dataset, tmp_path, capsys):
+    out, _ = run_dir
+    assert main(["pretrain", "--dataset", str(synthetic_dataset), "--out", str(out), *TINY]) == 2
+    _one_error_line(capsys, "already holds a run")
+    assert main(["pretrain", "--dataset", str(synthetic_dataset), "--out", str(tmp_path / "x"),
+                 "--resume", *TINY]) == 2
+    _one_error_line(capsys, "not found")
+    assert main(["pretrain", "--dataset", str(tmp_path / "nope.h5"), *TINY]) == 2
+    _one_error_line(capsys, "not found")
+
+
+# ---------------------------------------------------------------------- end to end
+@pytest.mark.slow
+def test_cli_end_to_end_on_smoke(smoke_dataset, tmp_path, capsys):
+    out = tmp_path / "smoke"
+    assert main(["pretrain", "--dataset", str(smoke_dataset), "--out", str(out), "--episodes", "20",
+                 "--val-episodes", "10", "--epochs", "1", *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "best: epoch 1" in printed and (out / "best.pt").exists()
+    assert main(["evaluate", "--dataset", str(smoke_dataset), "--split", "val", "--agent",
+                 str(out / "best.pt"), "--episodes-limit", "10"]) == 0

@@ -1,0 +1,114 @@
+"""``toolkit quickstart``: the whole pipeline on one preset, ending in a results table.
+
+    toolkit quickstart                      # smoke: about 10 minutes on a 2-core CPU
+    toolkit quickstart --preset standard    # the CPU benchmark (hours)
+
+Stages, each the ordinary command with its own checkpoints and logs, so a rerun skips what
+is finished and resumes what was interrupted:
+
+1. ``build-dataset``  -> ``datasets/build/PRESET.h5``
+2. ``pretrain``       -> ``OUT/pretrain/`` (behaviour cloning on Dijkstra expert trajectories)
+3. ``finetune``       -> ``OUT/finetune/`` (A3C from the pretrained extractor)
+4. ``evaluate`` on the test rooms: Random, the pretrained (behaviour-cloning) agent and
+   the fine-tuned agent -> ``OUT/results.md`` and ``OUT/results.json``
+5. ``visualize``      -> ``OUT/figures/``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+from toolkit.errors import CrgnavError
+
+# Budgets per preset: small enough for the smoke quick start to finish in ~10 minutes.
+BUDGETS = {
+    "smoke": {"pretrain_episodes": 2000, "pretrain_epochs": 4, "finetune_episodes": 400, "runs": 3},
+    "standard": {"pretrain_episodes": 6000, "pretrain_epochs": 6, "finetune_episodes": 20000, "runs": 5},
+    "paper": {"pretrain_episodes": 20000, "pretrain_epochs": 8, "finetune_episodes": 200000, "runs": 5},
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="smoke", help="dataset preset: smoke, standard or paper (default smoke)")
+    p.add_argument("--out", type=Path, help="run folder (default runs/quickstart-PRESET)")
+    p.add_argument("--dataset", type=Path, help="dataset file (default datasets/build/PRESET.h5)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes for the build and A3C")
+    p.add_argument("--seed", type=int, default=0, help="seed of every stage (default 0)")
+    p.add_argument("--pretrain-episodes", type=int, help="expert trajectories for pretraining")
+    p.add_argument("--pretrain-epochs", type=int, help="pretraining epochs")
+    p.add_argument("--finetune-episodes", type=int, help="A3C training episodes")
+    p.add_argument("--runs", type=int, help="evaluation runs per agent")
+    p.add_argument("--no-figures", action="store_true", help="skip toolkit visualize")
+
+
+def _stage(name: str, argv: list[str]) -> None:
+    from toolkit.cli import main
+
+    print(f"\n== {name}: toolkit {' '.join(argv)}", flush=True)
+    code = main(argv)
+    if code != 0:
+        raise CrgnavError(f"stage {name!r} failed (exit status {code}); fix it and rerun to continue")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.preset not in BUDGETS:
+        raise CrgnavError(f"unknown preset {args.preset!r}; choose from {', '.join(BUDGETS)}")
+    budget = dict(BUDGETS[args.preset])
+    for key in budget:
+        if getattr(args, key, None) is not None:
+            budget[key] = getattr(args, key)
+    out = args.out or Path("runs") / f"quickstart-{args.preset}"
+    dataset = args.dataset or Path("datasets/build") / f"{args.preset}.h5"
+    pre, fine, figures = out / "pretrain", out / "finetune", out / "figures"
+    seed = str(args.seed)
+    started = time.perf_counter()
+
+    _stage("build", ["build-dataset", "--preset", args.preset, "--out", str(dataset),
+                     "--workers", str(args.workers), "--no-progress"])
+    if not (pre / "results.json").exists():
+        _stage("pretrain", ["pretrain", "--dataset", str(dataset), "--out", str(pre), "--seed", seed,
+                            "--episodes", str(budget["pretrain_episodes"]),
+                            "--epochs", str(budget["pretrain_epochs"]),
+                            *(["--resume"] if (pre / "last.pt").exists() else [])])
+    if not (fine / "results.json").exists():
+        _stage("finetune", ["finetune", "--dataset", str(dataset), "--init", str(pre / "best.pt"),
+                            "--out", str(fine), "--seed", seed, "--workers", str(args.workers),
+                            "--episodes", str(budget["finetune_episodes"]),
+                            *(["--resume"] if (fine / "last.pt").exists() else [])])
+    table = evaluate_all(dataset, out, {"Random": "random", "Pretrained (behaviour cloning)": str(pre / "best.pt"),
+                                        "CRG-TSR (pretrained + A3C)": str(fine / "best.pt")},
+                         runs=budget["runs"], seed=args.seed)
+    if not args.no_figures:
+        _stage("visualize", ["visualize", "--dataset", str(dataset), "--checkpoint", str(fine / "best.pt"),
+                             "--agents", f"random,expert,{pre / 'best.pt'}", "--split", "test",
+                             "--curves", f"pretrained + A3C={fine}", "--seed", seed, "--out", str(figures)])
+    print("\n" + table)
+    print(f"\nquickstart finished in {(time.perf_counter() - started) / 60:.1f} min: "
+          f"{out / 'results.md'}, {out / 'results.json'}" + ("" if args.no_figures else f", {figures}/"))
+    return 0
+
+
+def evaluate_all(dataset: Path, out: Path, agents: dict[str, str], runs: int, seed: int) -> str:
+    """Score each agent on the test split; write results.md (table) and results.json."""
+    from toolkit.agents import load_agent
+    from toolkit.evaluate import evaluate_agent
+    from toolkit.io import atomic_path, write_json
+    from toolkit.metrics import format_comparison
+    from toolkit.offline.dataset import open_dataset
+
+    print("\n== evaluate: test split, " + ", ".join(agents), flush=True)
+    ds = open_dataset(dataset, splits=("test",))
+    rows, results = [], {}
+    for name, spec in agents.items():
+        agg = evaluate_agent(ds, "test", load_agent(spec, ds, seed), runs=runs, seed=seed)
+        agg.pop("per_run", None)
+        rows.append((name, agg))
+        results[name] = {"agent": spec, **agg}
+    table = format_comparison(rows, title=f"Test split of {dataset.name}", extra=f"{runs} runs per agent.")
+    with atomic_path(out / "results.md") as tmp:
+        tmp.write_text(table + "\n")
+    write_json(out / "results.json", {"dataset": str(dataset), "split": "test", "runs": runs, "agents": results})
+    return table
