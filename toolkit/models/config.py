@@ -67,6 +67,10 @@ class ModelConfig:
     """Previous-action embedding width (7 rows: 6 actions + 'none' at episode start)."""
     target_embed: int = 32
     """Target-category embedding width (policy and bc_head; a documented deviation)."""
+    bc_prior: bool = True
+    """The actor's logits are added to the pretraining head's (a residual policy) and the
+    actor starts near zero, so A3C starts from the behaviour-cloning policy instead of
+    throwing it away; the paper transfers the extractor only (False)."""
     bc_hidden: int = 256
     """Hidden width of the pretraining action head."""
     baseline_dim: int = 512

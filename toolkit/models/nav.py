@@ -343,6 +343,8 @@ class PolicyNet(nn.Module):
         self.lstm = StackedLSTM(rep_dim + cfg.action_embed + cfg.target_embed, cfg.hidden, cfg.lstm_layers)
         self.actor = nn.Linear(cfg.hidden, NUM_ACTIONS)
         self.critic = nn.Linear(cfg.hidden, 1)
+        nn.init.normal_(self.actor.weight, std=0.01)  # near-uniform (or near-prior) start, as pytorch-a3c
+        nn.init.zeros_(self.actor.bias)
 
     def forward(self, rep: Tensor, prev_action: Tensor, target: Tensor, state: tuple[Tensor, Tensor] | None):
         tgt = self.target_embedding(target)[:, None].expand(-1, rep.shape[1], -1)
@@ -415,6 +417,8 @@ class NavModel(nn.Module):
         # state None reaches the LSTM as the zero state (its first recurrent product is skipped)
         with self._precision(rep.device):
             logits, value, state = self.policy_net(rep, prev_action, target, state)
+            if self.config.bc_prior:
+                logits = logits + self.bc_head(rep, target)
         return logits.float(), value.float(), (state[0].float(), state[1].float())
 
     def action_head(self, rep: Tensor, target: Tensor) -> Tensor:

@@ -1,0 +1,57 @@
+"""The greedy A3C agent: ``toolkit evaluate --agent OUT/best.pt`` plays fine-tuned checkpoints.
+
+Importing this module registers the loader for ``"finetune"`` checkpoints with
+:func:`toolkit.agents.register_checkpoint_loader` (``toolkit.agents`` imports it lazily).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from toolkit.agents import register_checkpoint_loader
+from toolkit.constants import NUM_ACTIONS
+from toolkit.models import NavModel
+from toolkit.models.checkpoint import model_from_checkpoint
+from toolkit.models.inputs import gather, window_ids
+
+
+class A3CAgent:
+    """argmax of the policy's logits; one batched forward pass over the running episodes.
+
+    The LSTM state is kept as (layers, B, H) for all B episodes and indexed by ``rows``; a
+    previous action of -1 (the evaluator's "none") becomes the embedding row 6.
+    """
+
+    def __init__(self, model: NavModel, dataset, name: str = "a3c") -> None:
+        self.model = model.eval()
+        self.dataset = dataset
+        self.name = name
+        self.length = model.config.seq_len
+
+    def reset(self, targets: np.ndarray, seed: int) -> None:
+        self.state = self.model.initial_state(len(targets))
+
+    @torch.inference_mode()
+    def act(self, rows, states, targets, prev_actions, history) -> np.ndarray:
+        rows_t = torch.as_tensor(np.asarray(rows, dtype=np.int64))
+        ids = np.stack([window_ids(history[r], self.length) for r in rows])  # (b, L)
+        obs = gather(self.dataset, ids, targets)
+        rep = self.model.represent(obs)  # (b, 1, D)
+        prev = np.where(np.asarray(prev_actions) < 0, NUM_ACTIONS, prev_actions)
+        prev = torch.as_tensor(prev, dtype=torch.int64)[:, None]  # (b, 1)
+        h, c = self.state[0][:, rows_t], self.state[1][:, rows_t]
+        logits, _, (h, c) = self.model.policy(rep, prev, obs.target, (h, c))
+        self.state[0][:, rows_t] = h
+        self.state[1][:, rows_t] = c
+        return logits[:, 0].argmax(-1).numpy()
+
+
+def load_finetune_agent(ckpt: dict, dataset, seed: int, path: Path) -> A3CAgent:
+    model = model_from_checkpoint(ckpt, dataset)
+    return A3CAgent(model, dataset, name=f"a3c:{Path(path).name}")
+
+
+register_checkpoint_loader("finetune", load_finetune_agent)

@@ -1,0 +1,583 @@
+"""``toolkit finetune``: A3C over the offline graph, from the pretrained extractor or scratch.
+
+    toolkit finetune --dataset smoke.h5 --init runs/pretrain/best.pt --workers 2 \
+        --episodes 2000 --out runs/finetune
+    toolkit evaluate --dataset smoke.h5 --split test --agent runs/finetune/best.pt --runs 5
+
+The main process loads the dataset once (``share_memory()``: workers map it), holds the
+shared model (its parameters are views of one shared flat buffer) and the
+:class:`~rl.shared_adam.SharedAdam`, starts ``--workers`` processes from a fork server
+(:func:`rl.worker.worker_main`; each steps ``--envs-per-worker`` environments in lockstep),
+and collects their reports. It writes to ``--out``:
+
+- ``log.jsonl``: one ``{"kind": "train", ...}`` line every ``--log-every`` episodes (means
+  since the previous line and moving averages over the last 100 episodes: reward, success
+  rate, episode length, losses, entropy, gradient norm) and one ``{"kind": "val", ...}``
+  line per validation; TensorBoard event files too when ``tensorboard`` is installed.
+- ``best.pt``: the checkpoint with the highest validation SR so far (the initial model is
+  validated as step 0, so ``best`` never scores below it); ``last.pt``: the latest one.
+  Both are written atomically and are ``toolkit evaluate --agent`` checkpoints.
+
+``--init`` loads a ``toolkit pretrain`` checkpoint: its model config *is* the architecture
+(model switches given on the command line must agree with it), and its ``extractor.*`` and
+``bc_head.*`` weights are loaded with ``strict=True`` into ``model.extractor`` and
+``model.bc_head``. The policy LSTM, actor and critic (``policy_net``) start fresh: the
+pretraining head is a feed-forward MLP with no recurrent state, so there is nothing of the
+same shape to copy. With the model's ``bc_prior`` (the default) the actor's logits are added
+to the bc_head's and the actor starts near zero, so step 0 plays the behaviour-cloning policy
+and A3C fine-tunes the head with the rest; with ``bc_prior=False`` (the paper's setting) the
+head gets no gradient and is carried along unchanged. Without
+``--init`` the whole model starts from scratch (the paper's "without pre-training" row).
+
+Ctrl-C stops the workers, saves ``last.pt`` and exits with status 130; ``--resume``
+continues from ``last.pt`` (model, optimizer state, counters, best SR). A worker that dies is
+reported as ``worker R died: ...``; the other workers are stopped, nothing is written over
+the last good checkpoint, and the exit status is 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args
+from toolkit.errors import CrgnavError
+from toolkit.io import write_json
+
+
+def _help(text: str, **kw: Any) -> Any:
+    return field(metadata={"help": text}, **kw)
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Everything a fine-tuning run depends on; ``asdict`` goes into every checkpoint."""
+
+    dataset: str = _help("dataset file (HDF5) with train and val scenes", default="")
+    out: str = _help("output folder: log.jsonl, best.pt, last.pt", default="runs/finetune")
+    init: str | None = _help("pretrained checkpoint (toolkit pretrain): its extractor and model "
+                             "config are used; without it the model starts from scratch", default=None)
+    model: str | None = _help("architecture without --init: crg-tsr (default) or baseline", default=None)
+    no_crg: bool = _help("ablation: identity adjacency instead of the learned relation graph", default=False)
+    no_temporal: bool = _help("ablation: no temporal attention", default=False)
+    no_spatial: bool = _help("ablation: no spatial attention", default=False)
+    no_region: bool = _help("ablation: no region attention", default=False)
+    graph: str | None = _help("adjacency: crg (default), distance, attention, recurrent", default=None)
+    seq_len: int | None = _help("frames per window L (default 4)", default=None)
+    heads: int | None = _help("attention heads (default 4)", default=None)
+    layers: int | None = _help("layers of each attention module (default 2)", default=None)
+    episodes: int | None = _help("stop after this many training episodes in all (default 1000 "
+                                 "when --steps is not given)", default=None)
+    steps: int | None = _help("stop after this many environment steps in all", default=None)
+    workers: int = _help("worker processes (default: the number of CPU cores)",
+                         default_factory=lambda: os.cpu_count() or 1)
+    envs_per_worker: int = _help("environments each worker steps in lockstep and acts on in one batched "
+                                 "forward pass (A2C/PAAC-style batched A3C workers)", default=4)
+    lr: float = _help("learning rate of the shared Adam (the paper's 1e-4)", default=1e-4)
+    num_steps: int = _help("steps per rollout before an update (ends earlier at the episode's end)",
+                           default=20)
+    gamma: float = _help("discount factor", default=0.99)
+    tau: float = _help("GAE lambda (1.0: n-step returns minus the value)", default=1.0)
+    entropy_beta: float = _help("entropy bonus weight", default=0.01)
+    value_coef: float = _help("value loss weight", default=0.5)
+    max_grad_norm: float = _help("clip each update's gradient norm to this", default=50.0)
+    precision: str = _help("matmul precision of the workers' rollout recompute (the backpropagated "
+                           "pass): fp32, bf16 or auto (bf16 on CPUs with AMX)", default="auto")
+    act_precision: str = _help("matmul precision of acting and validation: fp32, bf16 or auto (small-batch "
+                               "acting is fastest in fp32 on CPUs)", default="fp32")
+    eval_every: int = _help("validate on the fixed val episodes every this many episodes",
+                            default=200)
+    eval_episodes: int | None = _help("validate on only the first K val episodes", default=None)
+    log_every: int = _help("write a train line to log.jsonl every this many episodes", default=10)
+    seed: int = _help("seed of the model initialization and of the workers' episodes", default=0)
+    resume: bool = _help("continue the run in --out from its last.pt", default=False)
+
+    def validate(self) -> FinetuneConfig:
+        problems = []
+        for name in ("workers", "envs_per_worker", "num_steps", "eval_every", "log_every"):
+            if getattr(self, name) < 1:
+                problems.append(f"--{name.replace('_', '-')} must be at least 1")
+        for name in ("episodes", "steps", "eval_episodes", "seq_len", "heads", "layers"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                problems.append(f"--{name.replace('_', '-')} must be at least 1")
+        if self.lr <= 0 or self.max_grad_norm <= 0:
+            problems.append("--lr and --max-grad-norm must be positive")
+        if not 0 < self.gamma <= 1 or not 0 <= self.tau <= 1:
+            problems.append("--gamma must be in (0, 1] and --tau in [0, 1]")
+        for name in ("precision", "act_precision"):
+            if getattr(self, name) not in ("fp32", "bf16", "auto"):
+                problems.append(f"--{name.replace('_', '-')} must be fp32, bf16 or auto, got {getattr(self, name)!r}")
+        if self.model is not None and self.model not in ("crg-tsr", "baseline"):
+            problems.append(f"--model must be crg-tsr or baseline, got {self.model!r}")
+        if problems:
+            raise CrgnavError("; ".join(problems))
+        return self
+
+    def architecture(self) -> dict[str, Any]:
+        """ModelConfig overrides asked for on the command line (only those given)."""
+        arch: dict[str, Any] = {}
+        if self.model is not None:
+            arch["variant"] = self.model
+        for name in ("crg", "temporal", "spatial", "region"):
+            if getattr(self, f"no_{name}"):
+                arch[name] = False
+        if self.graph is not None:
+            arch["graph"] = self.graph
+        for name in ("seq_len", "heads", "layers"):
+            if getattr(self, name) is not None:
+                arch[name] = getattr(self, name)
+        return arch
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_dataclass_arguments(parser, FinetuneConfig)
+
+
+def config_from_args(args: argparse.Namespace) -> FinetuneConfig:
+    return dataclass_from_args(FinetuneConfig, args).validate()
+
+
+def run(args: argparse.Namespace) -> int:
+    return finetune(config_from_args(args))
+
+
+# ---------------------------------------------------------------------- model setup
+def model_from_pretrain(path: str, dataset, arch: dict[str, Any], seed: int):
+    """A NavModel with the pretrained extractor (and bc_head) of ``path``; policy_net fresh.
+
+    Explicit key mapping: ``extractor.<k>`` -> ``model.extractor.<k>`` and ``bc_head.<k>`` ->
+    ``model.bc_head.<k>``, each loaded with ``strict=True``. Any mismatch is a CrgnavError.
+    """
+    from toolkit.models import ModelConfig, build_model
+    from toolkit.models.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    if ckpt.get("kind") != "pretrain":
+        hint = " (use --resume to continue a fine-tuning run)" if ckpt.get("kind") == "finetune" else ""
+        raise CrgnavError(f"--init {path} is a {ckpt.get('kind')!r} checkpoint, expected 'pretrain'{hint}")
+    cfg = ModelConfig.from_dict(ckpt["model_config"])
+    wrong = {k: (getattr(cfg, k), v) for k, v in arch.items() if getattr(cfg, k) != v}
+    if wrong:
+        pairs = ", ".join(f"{k}={have!r} (asked {want!r})" for k, (have, want) in wrong.items())
+        raise CrgnavError(f"--init {path} holds a different architecture: {pairs}; "
+                          f"drop the model switches or pick a matching checkpoint")
+    _check_data_dims(cfg, dataset, path)
+    fingerprint = ckpt.get("dataset_fingerprint")
+    if fingerprint is not None and fingerprint != dataset.fingerprint:
+        raise CrgnavError(f"--init {path} was pretrained on a dataset built with config {fingerprint}, "
+                          f"but {dataset.path} was built with {dataset.fingerprint}")
+    model = build_model(cfg, seed=seed)
+    state = ckpt["model_state"]
+    for module_name in ("extractor", "bc_head"):
+        prefix = module_name + "."
+        sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        if not sub:
+            raise CrgnavError(f"--init {path} has no {module_name}.* weights")
+        try:
+            getattr(model, module_name).load_state_dict(sub, strict=True)
+        except RuntimeError as exc:
+            detail = " ".join(str(exc).split())[:240]
+            raise CrgnavError(f"--init {path}: its {module_name} does not fit the model ({detail})") from None
+    return model
+
+
+def _check_data_dims(cfg, dataset, path) -> None:
+    c, h, w = dataset.feature_shape
+    if (cfg.feature_channels, *cfg.feature_hw) != (c, h, w) or cfg.appearance_dim != dataset.appearance_dim:
+        raise CrgnavError(f"{path} expects features {(cfg.feature_channels, *cfg.feature_hw)} and appearance "
+                          f"{cfg.appearance_dim}, but {dataset.path} has {(c, h, w)} and {dataset.appearance_dim}")
+
+
+# ---------------------------------------------------------------------- logging
+class Curves:
+    """Training curves: per-episode stats, moving averages over 100 episodes, jsonl + TB."""
+
+    WINDOW = 100
+
+    def __init__(self, out: Path, log_every: int) -> None:
+        from toolkit.io import append_jsonl
+
+        self._append = append_jsonl
+        self.path = out / "log.jsonl"
+        self.log_every = log_every
+        self.recent: deque[dict] = deque(maxlen=self.WINDOW)
+        self.pending_episodes: list[dict] = []
+        self.pending_updates: list[dict] = []
+        self.tb = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out / "tensorboard"))
+        except ImportError:
+            pass
+
+    def update(self, stats: dict) -> None:
+        self.pending_updates.append(stats)
+
+    def episodes(self, stats: list[dict], counters: dict) -> None:
+        """The episodes one update ended (a batched worker may end several); a line is written
+        when the episode counter crossed a multiple of ``log_every``."""
+        self.recent.extend(stats)
+        self.pending_episodes.extend(stats)
+        done = counters["episodes"]
+        if stats and done // self.log_every > (done - len(stats)) // self.log_every:
+            self.flush(counters)
+
+    def moving(self) -> dict[str, float]:
+        n = max(len(self.recent), 1)
+        return {"reward_avg": sum(e["reward"] for e in self.recent) / n,
+                "sr_avg": sum(e["success"] for e in self.recent) / n,
+                "length_avg": sum(e["length"] for e in self.recent) / n}
+
+    def flush(self, counters: dict) -> None:
+        eps, ups = self.pending_episodes, self.pending_updates
+        if not eps and not ups:
+            return
+        row: dict[str, Any] = {"kind": "train", **counters, "time": round(time.time(), 1)}
+        if eps:
+            row.update(reward=_mean(eps, "reward"), success=_mean(eps, "success"), length=_mean(eps, "length"))
+        for key in ("loss", "policy_loss", "value_loss", "entropy", "grad_norm"):
+            if ups:
+                row[key] = _mean(ups, key)
+        row.update(self.moving())
+        self._append(self.path, row)
+        if self.tb is not None:
+            for key, value in row.items():
+                if key not in ("kind", "time", "episodes", "steps", "updates"):
+                    self.tb.add_scalar(f"train/{key}", value, counters["steps"])
+        self.pending_episodes, self.pending_updates = [], []
+
+    def validation(self, row: dict) -> None:
+        self._append(self.path, row)
+        if self.tb is not None:
+            for key in ("sr", "spl", "sr_l5", "spl_l5"):
+                if row.get(key) is not None:
+                    self.tb.add_scalar(f"val/{key}", row[key], row["steps"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    return float(sum(float(r[key]) for r in rows) / len(rows))
+
+
+# ---------------------------------------------------------------------- the run
+class WorkerDied(Exception):
+    pass
+
+
+class Trainer:
+    """Main-process side of a run: shared model and optimizer, workers, validation, checkpoints."""
+
+    def __init__(self, cfg: FinetuneConfig) -> None:
+        from rl.shared_adam import FlatParameters, SharedAdam
+        from toolkit.models import ModelConfig, build_model
+        from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint
+        from toolkit.offline.dataset import open_dataset
+
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.last_path, self.best_path = self.out / "last.pt", self.out / "best.pt"
+        if self.last_path.exists() and not cfg.resume:
+            raise CrgnavError(f"{self.out} already holds a run (last.pt): add --resume to continue it, "
+                              f"or choose another --out")
+        if cfg.resume and not self.last_path.exists():
+            raise CrgnavError(f"--resume: {self.last_path} not found")
+        if not cfg.dataset:
+            raise CrgnavError("--dataset is required")
+        ds = open_dataset(cfg.dataset, splits=("train", "val"))
+        if not ds.scene_indices("train"):
+            raise CrgnavError(f"{cfg.dataset} has no train scenes")
+        if len(ds.episodes.get("val", ())) == 0:
+            raise CrgnavError(f"{cfg.dataset} has no val episodes to validate on")
+        self.dataset = ds
+        self.counters = {"episodes": 0, "steps": 0, "updates": 0}
+        self.best_sr: float | None = None
+        self.init_val: dict | None = None
+        optimizer_state = None
+        if cfg.resume:
+            ckpt = load_checkpoint(self.last_path, kind="finetune")
+            if ckpt.get("dataset_fingerprint") != ds.fingerprint:
+                raise CrgnavError(f"{self.last_path} was trained on a dataset built with config "
+                                  f"{ckpt.get('dataset_fingerprint')}, but {ds.path} was built with {ds.fingerprint}")
+            model = model_from_checkpoint(ckpt, ds)
+            self.counters = {k: int(ckpt.get(k, 0)) for k in self.counters}
+            self.best_sr = ckpt.get("best_val_sr")
+            self.init_val = ckpt.get("init_val")
+            optimizer_state = ckpt.get("optimizer_state")
+        elif cfg.init:
+            model = model_from_pretrain(cfg.init, ds, cfg.architecture(), cfg.seed)
+        else:
+            model = build_model(ModelConfig.for_dataset(ds, **cfg.architecture()), seed=cfg.seed)
+        self.model_config = model.config
+        self.shared = model  # its parameters: views of one shared-memory buffer
+        self.optimizer = SharedAdam(FlatParameters(model, share=True), lr=cfg.lr)
+        if optimizer_state is not None:
+            self.optimizer.load_state_dict(optimizer_state)
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.lr
+        self.optimizer.share_memory()
+        ds.share_memory()
+        from rl.worker import worker_model
+
+        self.eval_model = build_model(self.model_config)  # snapshots to save (the model's own config)
+        self.val_model = worker_model(self.model_config, cfg.act_precision)  # the same, validated
+
+    # -------------------------------------------------------------- validation
+    def validate(self) -> dict:
+        """Validate a snapshot of the shared weights; save last.pt (and best.pt if better)."""
+        from rl.agent import A3CAgent
+        from toolkit.evaluate import evaluate_agent
+
+        self.eval_model.load_state_dict(self.shared.state_dict())
+        self.val_model.load_state_dict(self.eval_model.state_dict())
+        agent = A3CAgent(self.val_model, self.dataset)
+        res = evaluate_agent(self.dataset, "val", agent, runs=1, seed=self.cfg.seed,
+                             episodes_limit=self.cfg.eval_episodes)
+        overall = {k: res["overall"][k] for k in ("sr", "spl", "sr_l5", "spl_l5")}
+        sr = overall["sr"] or 0.0
+        improved = self.best_sr is None or sr > self.best_sr
+        if improved:
+            self.best_sr = sr
+        row = {"kind": "val", **self.counters, "time": round(time.time(), 1), **overall, "best": improved}
+        self.save(self.last_path, overall)
+        if improved:
+            self.save(self.best_path, overall)
+        return row
+
+    def save(self, path: Path, val: dict | None) -> None:
+        """Atomic checkpoint of the model in ``eval_model`` (a snapshot of the shared one)."""
+        from toolkit.models.checkpoint import save_checkpoint
+
+        save_checkpoint(path, "finetune", self.eval_model, self.dataset, **self.counters,
+                        optimizer_state=self.optimizer.state_dict(), val=val, best_val_sr=self.best_sr,
+                        init_val=self.init_val, finetune_config=dataclasses.asdict(self.cfg))
+
+    def save_last(self) -> None:
+        self.eval_model.load_state_dict(self.shared.state_dict())
+        self.save(self.last_path, None)
+
+    # -------------------------------------------------------------- budget
+    def limits(self) -> tuple[int | None, int | None]:
+        """(episodes, steps) totals; 1000 episodes when neither is given."""
+        if self.cfg.episodes is None and self.cfg.steps is None:
+            return 1000, None
+        return self.cfg.episodes, self.cfg.steps
+
+    def budget(self) -> tuple[str, int]:
+        """The unit and total the progress bar counts."""
+        episodes, steps = self.limits()
+        return ("steps", steps) if steps is not None else ("episodes", episodes)  # type: ignore[return-value]
+
+    def done(self) -> bool:
+        episodes, steps = self.limits()
+        return ((episodes is not None and self.counters["episodes"] >= episodes)
+                or (steps is not None and self.counters["steps"] >= steps))
+
+
+def _start_ignoring_sigint(procs) -> None:
+    """Start the workers with SIGINT ignored (inherited across exec, kept by Python), so a
+    Ctrl-C reaches only the main process, which stops them in order."""
+    import signal
+
+    try:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread: nothing to protect
+        previous = None
+    try:
+        for p in procs:
+            p.start()
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
+def _bc_val_sr(trainer: Trainer) -> float | None:
+    """Val SR of the --init checkpoint's own (behaviour-cloning) agent, for comparison; None
+    when no loader for pretraining checkpoints is available."""
+    from toolkit.agents import checkpoint_agent
+    from toolkit.evaluate import evaluate_agent
+
+    try:
+        agent = checkpoint_agent(trainer.cfg.init, trainer.dataset, trainer.cfg.seed)
+        res = evaluate_agent(trainer.dataset, "val", agent, runs=1, seed=trainer.cfg.seed,
+                             episodes_limit=trainer.cfg.eval_episodes)
+    except CrgnavError as exc:
+        print(f"note: not scoring the --init agent ({exc})", file=sys.stderr)
+        return None
+    return res["overall"]["sr"]
+
+
+def finetune(cfg: FinetuneConfig) -> int:
+    """Run (or resume) fine-tuning; returns the exit status (0, 1: a worker died, 130: Ctrl-C)."""
+    import torch
+
+    # one thread in the main process: the workers own the cores (oversubscribed OpenMP
+    # threads spin: validation measured 60x slower on a busy 2-core machine)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) - cfg.workers))
+    try:
+        return _finetune(cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _finetune(cfg: FinetuneConfig) -> int:
+    from tqdm.auto import tqdm
+
+    trainer = Trainer(cfg)
+    out = trainer.out
+    out.mkdir(parents=True, exist_ok=True)
+    curves = Curves(out, cfg.log_every)
+    # ALGO LOGIC: step 0, the initial model on the fixed val episodes (best.pt >= init)
+    if not cfg.resume:
+        row = trainer.validate()
+        trainer.init_val = {k: row[k] for k in ("sr", "spl", "sr_l5", "spl_l5")}
+        row["init"] = True
+        bc_sr = _bc_val_sr(trainer) if cfg.init else None
+        if bc_sr is not None:
+            trainer.init_val["bc_sr"] = row["bc_sr"] = bc_sr
+        curves.validation(row)
+        trainer.save(trainer.last_path, trainer.init_val)
+        trainer.save(trainer.best_path, trainer.init_val)
+        bc = "" if bc_sr is None else f" (the --init behaviour-cloning agent: {100 * bc_sr:.1f}%)"
+        print(f"step 0: val SR {100 * (row['sr'] or 0):.1f}%{bc}", file=sys.stderr)
+    if trainer.done():
+        print(f"nothing to do: the budget is already reached ({trainer.counters})", file=sys.stderr)
+        return 0
+
+    from rl.worker import Progress, failure_hook, worker_context, worker_main
+
+    ctx = worker_context()
+    queue, stop = ctx.Queue(), ctx.Event()
+    progress = Progress(ctx, trainer.counters["episodes"], trainer.counters["steps"])
+    base_seed = cfg.seed * 1_000_003 + trainer.counters["updates"]  # a resumed run sees new episodes
+    procs = [ctx.Process(target=worker_main, name=f"a3c-worker-{rank}", daemon=True,
+                         args=(rank, cfg, trainer.model_config, trainer.dataset, trainer.optimizer,
+                               queue, stop, progress, trainer.limits(), base_seed + 7919 * rank,
+                               failure_hook(rank)))
+             for rank in range(cfg.workers)]
+    _start_ignoring_sigint(procs)
+
+    unit, total = trainer.budget()
+    bar = tqdm(total=total, initial=min(trainer.counters[unit], total), unit=unit[:-1], desc="finetune",
+               dynamic_ncols=True, disable=None)
+    next_eval = (trainer.counters["episodes"] // cfg.eval_every + 1) * cfg.eval_every
+    exited: set[int] = set()
+    status = 0
+    last_validated: dict | None = None
+    row = {"sr": trainer.best_sr}
+
+    def handle(msg) -> None:
+        kind, rank = msg[0], msg[1]
+        if kind == "error":
+            raise WorkerDied(f"worker {rank} died: {msg[2]}", rank, msg[3])
+        if kind == "exit":
+            exited.add(rank)
+            return
+        _, _, stats, episodes = msg
+        trainer.counters["steps"] += stats["steps"]
+        trainer.counters["updates"] += 1
+        curves.update(stats)
+        if unit == "steps":
+            bar.update(min(stats["steps"], max(total - bar.n, 0)))
+        if episodes:
+            trainer.counters["episodes"] += len(episodes)
+            curves.episodes(episodes, dict(trainer.counters))
+            if unit == "episodes":
+                bar.update(min(len(episodes), max(total - bar.n, 0)))
+            m = curves.moving()
+            bar.set_postfix(sr=f"{100 * m['sr_avg']:.0f}%", len=f"{m['length_avg']:.1f}",
+                            best=f"{100 * (trainer.best_sr or 0):.0f}%", refresh=False)
+
+    def poll(timeout: float) -> None:
+        import queue as queue_module
+
+        try:
+            handle(queue.get(timeout=timeout))
+        except queue_module.Empty:
+            return
+
+    def check_alive() -> None:
+        for rank, p in enumerate(procs):
+            if p.exitcode not in (None, 0) and rank not in exited:
+                deadline = time.monotonic() + 1.0  # its error report may still be in the queue
+                while time.monotonic() < deadline:
+                    poll(0.1)
+                code = p.exitcode
+                how = f"killed by signal {-code}" if code < 0 else f"exit status {code}"
+                raise WorkerDied(f"worker {rank} died: {how} (no report)", rank, None)
+
+    def stop_workers(drain: bool) -> None:
+        stop.set()
+        deadline = time.monotonic() + 30.0
+        while any(p.is_alive() for p in procs) and time.monotonic() < deadline:
+            try:
+                if drain:
+                    poll(0.1)
+                else:
+                    queue.get(timeout=0.1)
+            except WorkerDied:
+                pass
+            except Exception:  # noqa: BLE001 - draining only
+                pass
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join(timeout=5)
+
+    try:
+        while not trainer.done() and len(exited) < len(procs):
+            poll(0.25)
+            check_alive()
+            if trainer.counters["episodes"] >= next_eval:
+                next_eval += cfg.eval_every
+                curves.flush(dict(trainer.counters))
+                row = trainer.validate()
+                last_validated = dict(trainer.counters)
+                curves.validation(row)
+                bar.write(f"episode {row['episodes']}: val SR {100 * (row['sr'] or 0):.1f}%"
+                          + (" (best)" if row["best"] else ""))
+        stop_workers(drain=True)  # their last updates count
+        curves.flush(dict(trainer.counters))
+        if trainer.counters != last_validated:
+            row = trainer.validate()
+            curves.validation(row)
+        bar.close()
+        print(f"done: {trainer.counters['episodes']} episodes, {trainer.counters['steps']} steps; "
+              f"final val SR {100 * (row['sr'] or 0):.1f}%, best {100 * (trainer.best_sr or 0):.1f}% "
+              f"-> {trainer.best_path}")
+        write_json(out / "results.json", {
+            **dict(trainer.counters), "final_val": {k: row.get(k) for k in ("sr", "spl", "sr_l5", "spl_l5")},
+            "best_val_sr": trainer.best_sr, "init_val": trainer.init_val,
+            "best": str(trainer.best_path), "last": str(trainer.last_path)})
+    except WorkerDied as exc:
+        bar.close()
+        message, rank, tb = exc.args
+        stop_workers(drain=False)
+        if tb:
+            (out / f"worker-{rank}.traceback.txt").write_text(tb)
+        print(f"toolkit finetune: error: {message}; stopped the other workers; {trainer.last_path} "
+              f"is the last good checkpoint", file=sys.stderr)
+        status = 1
+    except KeyboardInterrupt:
+        bar.close()
+        stop_workers(drain=True)
+        curves.flush(dict(trainer.counters))
+        trainer.save_last()
+        print(f"toolkit finetune: interrupted; saved {trainer.last_path} "
+              f"({trainer.counters['episodes']} episodes, {trainer.counters['steps']} steps)", file=sys.stderr)
+        status = 130
+    finally:
+        curves.close()
+    return status

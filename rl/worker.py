@@ -1,0 +1,416 @@
+"""One A3C worker process: E environments acted in lockstep as one batched forward pass,
+the rollouts recomputed in one batched pass, the gradients handed to the shared model.
+
+Batched workers (the PAAC / A2C way of amortizing a forward pass over several environments,
+here inside every asynchronous A3C worker): a batch-1 forward of the full CRG-TSR costs
+about as much as a batch-4 one (the 4 x 16 MB of LSTM weights are read from memory per call
+whatever the batch), so each worker steps ``--envs-per-worker`` environments together.
+
+Per update (ALGO LOGIC):
+1. sync: ``local.data.copy_(shared)`` (one copy: parameters are views of one flat buffer,
+   :class:`rl.shared_adam.FlatParameters`);
+2. act ``num_steps`` lockstep steps under ``torch.inference_mode()``: ONE ``gather`` of the E
+   current windows of L frames, ONE batched ``represent`` + ``policy`` (batch E), one
+   ``multinomial`` draw for all E; then each env steps. An env whose episode ends closes its
+   rollout there (bootstrap 0 after Done, V(next state) when truncated) and starts a new
+   episode at once, so one env's ``num_steps`` steps may hold several rollouts, each an A3C
+   rollout of its own. After the last step one batched forward gives the bootstrap values
+   V_T of the rollouts cut by ``num_steps`` (and of those truncated mid-way);
+3. recompute every rollout of the update in one batched forward pass: the windows of all
+   rollouts are packed as one batch of (W, L) frames (no padding for ``represent``), then
+   ``policy`` runs over the rollouts padded to the longest (S, T) from their stored
+   (detached) LSTM states, with a mask;
+4. :func:`rl.a3c.batched_a3c_loss`: the sum of the rollouts' A3C losses (masked), one
+   ``backward`` on the local model, clip the gradient norm;
+5. hand-off: ONE copy of the local flat gradient into a buffer of the worker's own that
+   becomes the shared flat parameter's ``.grad`` (never the aliasing trick of pytorch-a3c's
+   ``ensure_shared_grads``, which silently accumulates once grads are zeroed to None), then
+   ``SharedAdam.step()`` on the shared buffer.
+
+The worker reports every update (and the episodes that ended in it) to the main process on
+a queue: ``("rollout", rank, update_stats, [episode_stats, ...])``; on an exception it sends
+``("error", rank, message, traceback)`` and exits with status 1; on a clean stop
+``("exit", rank, None)``. The run's budget is checked at every episode end and every step,
+so a worker stops mid-update once it is reached (its rollouts are cut there).
+
+Testing hook: ``CRGNAV_RL_FAIL="RANK:N"`` makes worker RANK raise after N updates;
+``"RANK:N:exit"`` makes it die without a word (``os._exit(3)``), like a killed process. It is
+read by the main process (workers fork from a server started earlier) and passed along.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import ctypes
+import dataclasses
+import os
+import signal
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rl.a3c import LossTerms, a3c_loss, batched_a3c_loss
+from rl.shared_adam import FlatParameters
+from toolkit.constants import NUM_ACTIONS
+from toolkit.env import OfflineNavEnv
+from toolkit.models import ModelConfig, NavModel, build_model
+from toolkit.models.inputs import gather
+
+if TYPE_CHECKING:
+    from rl.shared_adam import SharedAdam
+    from rl.train import FinetuneConfig
+
+NO_ACTION = NUM_ACTIONS  # row 6 of the action embedding: "no previous action"
+FAIL_ENV = "CRGNAV_RL_FAIL"
+
+
+@dataclass
+class Rollout:
+    """One A3C rollout of T steps of one env (one episode's stretch), enough to recompute it."""
+
+    windows: np.ndarray  # (T, L) global state ids of each step's window, -1 = before the episode
+    target: int
+    prev_actions: np.ndarray  # (T,) int64, 6 = none (first step of an episode)
+    actions: np.ndarray  # (T,) int64
+    rewards: np.ndarray  # (T,) float32
+    bootstrap: float  # V of the state after the last step; 0 after Done
+    state: tuple[Tensor, Tensor] | None  # LSTM (h, c) at the start, each (layers, H); None = zeros
+    logits: Tensor  # (T, 6) acting logits (for checks)
+    values: Tensor  # (T,) acting values (for checks)
+    terminated: bool
+    truncated: bool
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def worker_model(config: ModelConfig, precision: str) -> NavModel:
+    """A worker's local model: the shared architecture, its matmuls at ``precision``."""
+    return build_model(dataclasses.replace(config, precision=precision))
+
+
+class LocalModels:
+    """A worker's local copy of the shared model: one flat buffer of parameters (and one of
+    gradients), seen by two NavModels: ``train`` (the recompute, at ``precision``) and ``act``
+    (acting, at ``act_precision``): a shallow copy of ``train`` holding the very same modules
+    (NavModel reads its precision from ``config`` at every call), so no second set of weights.
+    """
+
+    def __init__(self, config: ModelConfig, precision: str, act_precision: str) -> None:
+        self.train = worker_model(config, precision)
+        self.flat = FlatParameters(self.train)
+        self.act = self.train
+        if act_precision != precision:
+            self.act = copy.copy(self.train)  # the same submodules and parameters
+            self.act.config = dataclasses.replace(self.train.config, precision=act_precision)
+
+    def sync(self, shared: Tensor) -> None:
+        self.flat.data.copy_(shared)
+
+
+class VecActor:
+    """Plays E training episodes in lockstep with one model, rollout batch by rollout batch.
+
+    Per env it keeps the current window of L state ids (-1 before the episode's start), the
+    target, the previous action and the LSTM state (row e of (layers, E, H)).
+    """
+
+    def __init__(self, model: NavModel, dataset, envs: list[OfflineNavEnv], seed: int) -> None:
+        self.model = model
+        self.dataset = dataset
+        self.envs = envs
+        self.length = model.config.seq_len
+        self.generator = torch.Generator().manual_seed(seed)
+        n = len(envs)
+        self.window = np.full((n, self.length), -1, dtype=np.int64)
+        self.targets = np.zeros(n, dtype=np.int64)
+        self.prev = np.full(n, NO_ACTION, dtype=np.int64)
+        self.state = model.initial_state(n)
+        self.reward = np.zeros(n)
+        self.infos: list[dict] = [{} for _ in range(n)]
+        for e in range(n):
+            self._begin(e, seed=seed + 104_729 * e)  # seed each env's RNG once, then let it run
+
+    def _begin(self, e: int, seed: int | None = None) -> None:
+        _, info = self.envs[e].reset(seed=seed)
+        self.window[e] = -1
+        self.window[e, -1] = info["state"]
+        self.targets[e] = info["target_index"]
+        self.prev[e] = NO_ACTION
+        self.state[0][:, e] = 0.0
+        self.state[1][:, e] = 0.0
+        self.reward[e] = 0.0
+        self.infos[e] = info
+
+    def _forward(self, window: np.ndarray, targets: np.ndarray, prev: np.ndarray,
+                 state: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+        obs = gather(self.dataset, window, targets)  # (B, L) frames, one gather for all envs
+        rep = self.model.represent(obs)  # (B, 1, D)
+        logits, values, state = self.model.policy(rep, torch.from_numpy(prev)[:, None], obs.target, state)
+        return logits[:, 0], values[:, 0], state  # (B, 6), (B,)
+
+    def episode_stats(self, e: int) -> dict[str, Any]:
+        info = self.infos[e]
+        return {"reward": float(self.reward[e]), "success": bool(info["success"]),
+                "length": int(info["episode_length"]), "l_opt": int(info["l_opt"]),
+                "room_type": info["room_type"]}
+
+    def rollout(self, num_steps: int, stop: Callable[[int, int], bool] | None = None
+                ) -> tuple[list[Rollout], list[dict[str, Any]]]:
+        """Up to ``num_steps`` lockstep steps of all E envs: (rollouts, stats of the episodes
+        that ended). ``stop(episodes_ended, steps_taken)`` (counts since its previous call) is
+        asked after every episode end and every step; True ends the batch right there.
+        """
+        n, length = len(self.envs), self.length
+        start_state = (self.state[0].clone(), self.state[1].clone())  # normal tensors: autograd-safe
+        windows = np.empty((num_steps, n, length), dtype=np.int64)  # (T, E, L) preallocated
+        targets = np.empty((num_steps, n), dtype=np.int64)
+        prevs = np.empty((num_steps, n), dtype=np.int64)
+        actions = np.empty((num_steps, n), dtype=np.int64)
+        rewards = np.zeros((num_steps, n), dtype=np.float32)
+        logits_buf = torch.empty(num_steps, n, NUM_ACTIONS)
+        values_buf = torch.empty(num_steps, n)
+        begin = [0] * n  # step where each env's open rollout began
+        begin_state: list[tuple[Tensor, Tensor] | None] = [(start_state[0][:, e], start_state[1][:, e])
+                                                           for e in range(n)]
+        end = [num_steps] * n  # one past each env's last step of this batch
+        closed = []  # (env, begin, end, start state, terminated, truncated), in order
+        truncated_rows = []  # (window, target, prev action, h, c): their V(next state) comes last
+        episodes: list[dict[str, Any]] = []
+        with torch.inference_mode():
+            for t in range(num_steps):
+                logits, values, (h, c) = self._forward(self.window, self.targets, self.prev, self.state)
+                drawn = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.generator)[:, 0]
+                windows[t], targets[t], prevs[t] = self.window, self.targets, self.prev
+                actions[t] = drawn.numpy()
+                logits_buf[t], values_buf[t] = logits, values
+                stepped, halted = n, False
+                for e, a in enumerate(drawn.tolist()):
+                    _, reward, terminated, truncated, info = self.envs[e].step(a)
+                    rewards[t, e] = reward
+                    self.reward[e] += reward
+                    self.infos[e] = info
+                    self.prev[e] = a
+                    self.state[0][:, e], self.state[1][:, e] = h[:, e], c[:, e]
+                    if not terminated:  # Done keeps the state: the evaluator's history convention
+                        self.window[e, :-1] = self.window[e, 1:]
+                        self.window[e, -1] = info["state"]
+                    if terminated or truncated:
+                        closed.append((e, begin[e], t + 1, begin_state[e], bool(terminated), bool(truncated)))
+                        if truncated:
+                            truncated_rows.append((self.window[e].copy(), int(self.targets[e]), a,
+                                                   h[:, e].clone(), c[:, e].clone()))
+                        episodes.append(self.episode_stats(e))
+                        self._begin(e)
+                        begin[e], begin_state[e] = t + 1, None
+                        if stop is not None and stop(1, 0):
+                            stepped, halted = e + 1, True
+                            break
+                for e in range(stepped, n):  # not stepped at t: their rollouts end before it
+                    end[e] = t
+                if halted or (stop is not None and stop(0, stepped)):
+                    for e in range(stepped):
+                        end[e] = t + 1
+                    break
+            # ALGO LOGIC: one batched pass for V_T of the rollouts cut here and of the truncated ones
+            still_open = [(e, begin[e], end[e], begin_state[e]) for e in range(n) if end[e] > begin[e]]
+            rows = [(self.window[e], int(self.targets[e]), int(self.prev[e]), self.state[0][:, e],
+                     self.state[1][:, e]) for e, *_ in still_open] + truncated_rows
+            bootstrap: list[float] = []
+            if rows:
+                window, target, prev, h, c = zip(*rows, strict=True)
+                _, values, _ = self._forward(np.stack(window), np.array(target), np.array(prev),
+                                             (torch.stack(h, 1), torch.stack(c, 1)))
+                bootstrap = values.tolist()
+        boot_truncated = iter(bootstrap[len(still_open):])
+        rollouts = []
+        for e, b, stop_at, state, terminated, truncated in closed:
+            boot = next(boot_truncated) if truncated else 0.0
+            rollouts.append(Rollout(windows[b:stop_at, e], int(targets[b, e]), prevs[b:stop_at, e],
+                                    actions[b:stop_at, e], rewards[b:stop_at, e], boot, state,
+                                    logits_buf[b:stop_at, e], values_buf[b:stop_at, e], terminated, truncated))
+        for (e, b, stop_at, state), boot in zip(still_open, bootstrap, strict=False):
+            rollouts.append(Rollout(windows[b:stop_at, e], int(targets[b, e]), prevs[b:stop_at, e],
+                                    actions[b:stop_at, e], rewards[b:stop_at, e], boot, state,
+                                    logits_buf[b:stop_at, e], values_buf[b:stop_at, e], False, False))
+        return rollouts, episodes
+
+
+def recompute(model: NavModel, dataset, rollouts: list[Rollout]) -> tuple[Tensor, Tensor, Tensor]:
+    """Logits (S, T, 6), values (S, T) and mask (S, T) of S rollouts in one batched pass.
+
+    ``represent`` sees the W = sum T_s windows of all rollouts packed as one (W, L) batch
+    (each step's output depends on its own window only, so nothing is padded there); its
+    output is scattered into (S, T, D), T the longest rollout, for ``policy``, which runs from
+    each rollout's stored start state (zeros for a rollout that starts an episode).
+    """
+    lengths = torch.tensor([r.num_steps for r in rollouts])
+    s, t = len(rollouts), int(lengths.max())
+    mask = torch.arange(t)[None, :] < lengths[:, None]  # (S, T)
+    targets = np.array([r.target for r in rollouts], dtype=np.int64)
+    obs = gather(dataset, np.concatenate([r.windows for r in rollouts]), np.repeat(targets, lengths.numpy()))
+    rep = model.represent(obs)[:, 0]  # (W, D)
+    padded = rep.new_zeros(s * t, rep.shape[-1]).index_copy(0, mask.flatten().nonzero()[:, 0], rep)
+    prev = torch.full((s, t), NO_ACTION, dtype=torch.int64)
+    prev[mask] = torch.from_numpy(np.concatenate([r.prev_actions for r in rollouts]))
+    layers, hidden = model.config.lstm_layers, model.config.hidden
+    zeros = torch.zeros(layers, hidden)
+    h = torch.stack([zeros if r.state is None else r.state[0] for r in rollouts], 1)  # (layers, S, H)
+    c = torch.stack([zeros if r.state is None else r.state[1] for r in rollouts], 1)
+    logits, values, _ = model.policy(padded.view(s, t, -1), prev, torch.from_numpy(targets), (h, c))
+    return logits, values, mask
+
+
+def rollout_loss(model: NavModel, dataset, rollouts: list[Rollout], cfg: FinetuneConfig) -> LossTerms:
+    """The sum of the rollouts' A3C losses, from one batched recompute."""
+    logits, values, mask = recompute(model, dataset, rollouts)
+    actions = torch.zeros(mask.shape, dtype=torch.int64)
+    rewards = torch.zeros(mask.shape)
+    actions[mask] = torch.from_numpy(np.concatenate([r.actions for r in rollouts]))
+    rewards[mask] = torch.from_numpy(np.concatenate([r.rewards for r in rollouts]))
+    bootstrap = torch.tensor([r.bootstrap for r in rollouts])
+    return batched_a3c_loss(logits, values, actions, rewards, mask, bootstrap, cfg.gamma, cfg.tau,
+                            cfg.entropy_beta, cfg.value_coef)
+
+
+def single_rollout_loss(model: NavModel, dataset, rollout: Rollout, cfg: FinetuneConfig) -> LossTerms:
+    """The reference: one rollout recomputed alone, :func:`rl.a3c.a3c_loss` (for tests)."""
+    logits, values, _ = recompute(model, dataset, [rollout])
+    return a3c_loss(logits[0], values[0], torch.from_numpy(rollout.actions), torch.from_numpy(rollout.rewards),
+                    rollout.bootstrap, cfg.gamma, cfg.tau, cfg.entropy_beta, cfg.value_coef)
+
+
+def hand_off_gradients(local: LocalModels, optimizer: SharedAdam, max_grad_norm: float) -> float:
+    """Clip the local gradients' norm, then copy the flat local gradient into the shared flat
+    parameter's ``.grad`` (a buffer of this process's own, allocated once). Parameters that
+    A3C gives no gradient (the bc_head, when ``bc_prior`` is off) hand over zeros, so Adam leaves them exactly as they
+    are. Returns the gradient norm before clipping.
+    """
+    norm = torch.nn.utils.clip_grad_norm_(local.train.parameters(), max_grad_norm)
+    shared = optimizer.flat
+    if shared.grad is None or shared.grad.data_ptr() == local.flat.grad.data_ptr():
+        shared.grad = torch.empty_like(local.flat.grad)
+    shared.grad.copy_(local.flat.grad)
+    return float(norm)
+
+
+def update(local: LocalModels, optimizer: SharedAdam, dataset, rollouts: list[Rollout],
+           cfg: FinetuneConfig) -> dict[str, float]:
+    """Steps 3-5: batched recompute, loss, backward, explicit hand-off, shared Adam step."""
+    loss = rollout_loss(local.train, dataset, rollouts, cfg)
+    local.flat.zero_grad()
+    loss.total.backward()
+    norm = hand_off_gradients(local, optimizer, cfg.max_grad_norm)
+    optimizer.step()
+    return {"loss": loss.total.item(), "policy_loss": loss.policy.item(), "value_loss": loss.value.item(),
+            "entropy": loss.entropy.item(), "grad_norm": norm, "steps": sum(r.num_steps for r in rollouts),
+            "rollouts": len(rollouts)}
+
+
+def failure_hook(rank: int) -> tuple[int, bool] | None:
+    """The ``CRGNAV_RL_FAIL`` testing hook for worker ``rank`` (read in the main process)."""
+    spec = os.environ.get(FAIL_ENV, "")
+    parts = spec.split(":")
+    if len(parts) < 2 or not parts[0].isdigit() or int(parts[0]) != rank:
+        return None
+    return int(parts[1]), len(parts) > 2 and parts[2] == "exit"
+
+
+class Progress:
+    """Run-wide counters in shared memory: ``[episodes, steps]``, updated under a lock.
+
+    Workers add to them as they go (every step, every episode end) and stop themselves, mid
+    rollout batch, once the budget is reached, so a busy main process (validating) never lets
+    them run past it: at most one episode per other worker ends after the budget is reached.
+    """
+
+    def __init__(self, ctx, episodes: int = 0, steps: int = 0) -> None:
+        self.counts = torch.tensor([episodes, steps], dtype=torch.int64).share_memory_()
+        self.lock = ctx.Lock()
+
+    def add(self, episodes: int, steps: int) -> None:
+        with self.lock:
+            self.counts[0] += episodes
+            self.counts[1] += steps
+
+    def reached(self, episodes: int | None, steps: int | None) -> bool:
+        e, s = self.counts.tolist()
+        return (episodes is not None and e >= episodes) or (steps is not None and s >= steps)
+
+
+def _release_free_memory() -> None:
+    """Give the heap's free pages back to the OS (glibc ``malloc_trim``): the recompute's
+    activations (a few hundred MB at the peak) are freed after every update, but glibc keeps
+    most of them mapped, which a worker's resident memory would otherwise hold on to."""
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to do
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
+def worker_context():
+    """The multiprocessing context for workers: "forkserver" where available, else "spawn".
+
+    A fork server imports torch (and this module) once; every worker is forked from it and
+    shares those pages copy-on-write, instead of paying the ~290 MB of private memory that
+    ``import torch`` costs each spawned interpreter. The server never runs an OpenMP region,
+    so forking it is safe (plain fork of the main process is not, once it has run OpenMP
+    threads). Its limit of 256 file descriptors per worker is far away: the model and the
+    Adam state are four shared tensors (:class:`rl.shared_adam.FlatParameters`).
+    """
+    from torch import multiprocessing as mp
+
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["rl.forkserver_preload"])
+        return ctx
+    return mp.get_context("spawn")
+
+
+def worker_main(rank: int, cfg: FinetuneConfig, model_config: ModelConfig, dataset, optimizer: SharedAdam,
+                queue, stop, progress: Progress, budget: tuple[int | None, int | None], seed: int,
+                fail: tuple[int, bool] | None = None) -> None:
+    """Entry point of a worker process (see :func:`worker_context`).
+
+    ``optimizer`` carries the shared flat parameters (``optimizer.flat``); ``budget``: the
+    (episodes, steps) totals of the run (None = no limit on that one); ``fail``: the testing
+    hook (:func:`failure_hook`).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    torch.set_num_threads(1)
+    try:
+        local = LocalModels(model_config, cfg.precision, cfg.act_precision)
+        if local.flat.data.numel() != optimizer.flat.numel():
+            raise RuntimeError(f"the shared model has {optimizer.flat.numel()} parameters, "
+                               f"the worker's {local.flat.data.numel()}")
+        envs = [OfflineNavEnv(dataset, split="train", copy_observations=False)
+                for _ in range(cfg.envs_per_worker)]
+        actor = VecActor(local.act, dataset, envs, seed)
+
+        def halt(episodes: int, steps: int) -> bool:
+            progress.add(episodes, steps)
+            return stop.is_set() or progress.reached(*budget)
+
+        updates = 0
+        while not stop.is_set() and not progress.reached(*budget):
+            local.sync(optimizer.flat.detach())
+            rollouts, episodes = actor.rollout(cfg.num_steps, halt)
+            stats = update(local, optimizer, dataset, rollouts, cfg)
+            del rollouts
+            _release_free_memory()
+            updates += 1
+            queue.put(("rollout", rank, stats, episodes))
+            if fail is not None and updates >= fail[0]:
+                if fail[1]:
+                    os._exit(3)
+                raise RuntimeError(f"injected failure after {updates} updates ({FAIL_ENV})")
+        queue.put(("exit", rank, None))
+    except BaseException as exc:  # report, then die with a non-zero status
+        last = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+        queue.put(("error", rank, last, traceback.format_exc()))
+        raise SystemExit(1) from None

@@ -1,0 +1,380 @@
+"""A3C fine-tuning (rl/): GAE and loss by hand, the batched multi-env loss against per-env
+losses, the gradient hand-off, the batched rollout recompute, the flat shared Adam, --init's
+strict mapping, and CLI runs (2 workers, resume, worker failure, Ctrl-C)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from rl.a3c import a3c_loss, batched_a3c_loss, discounted_returns, gae
+from rl.shared_adam import FlatParameters, SharedAdam
+from rl.train import FinetuneConfig, model_from_pretrain
+from rl.worker import (
+    LocalModels,
+    VecActor,
+    recompute,
+    rollout_loss,
+    single_rollout_loss,
+    update,
+    worker_model,
+)
+from toolkit.cli import main
+from toolkit.errors import CrgnavError
+from toolkit.models import ModelConfig, build_model
+from toolkit.models.checkpoint import load_checkpoint, save_checkpoint
+
+SMALL = dict(hidden=32, d_model=32, ffn_dim=32, bc_hidden=32, precision="fp32")
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------- GAE and loss
+def test_gae_and_returns_by_hand():
+    r = torch.tensor([1.0, 0.0, 2.0])
+    v = torch.tensor([0.5, 0.2, 0.1])
+    # deltas: 1 + .9*.2 - .5 = .68; 0 + .9*.1 - .2 = -.11; 2 + .9*.3 - .1 = 2.17
+    a = gae(r, v, 0.3, gamma=0.9, tau=0.5)
+    assert torch.allclose(a, torch.tensor([0.68 + 0.45 * 0.8665, -0.11 + 0.45 * 2.17, 2.17]))
+    ret = discounted_returns(r, 0.3, gamma=0.9)
+    assert torch.allclose(ret, torch.tensor([2.8387, 2.043, 2.27]))
+    # tau = 1: GAE is the n-step return minus the value
+    assert torch.allclose(gae(r, v, 0.3, gamma=0.9, tau=1.0), ret - v)
+    # terminal: bootstrap 0
+    assert torch.allclose(discounted_returns(r, 0.0, gamma=0.9), torch.tensor([2.62, 1.8, 2.0]))
+
+
+def test_a3c_loss_by_hand():
+    logits = torch.zeros(2, 6, requires_grad=True)  # uniform: log p = -log 6, H = log 6
+    values = torch.tensor([1.0, 2.0], requires_grad=True)
+    actions = torch.tensor([0, 5])
+    rewards = torch.tensor([-0.01, 5.0])
+    terms = a3c_loss(logits, values, actions, rewards, 0.0)  # Done at the end: terminal
+    # R = [-0.01 + .99 * 5, 5] = [4.94, 5]; A = R - V = [3.94, 3.0] (tau = 1)
+    log6 = math.log(6)
+    policy = log6 * (3.94 + 3.0) - 2 * 0.01 * log6
+    value = 0.5 * (3.94**2 + 3.0**2)
+    assert terms.policy.item() == pytest.approx(policy, rel=1e-6)
+    assert terms.value.item() == pytest.approx(value, rel=1e-6)
+    assert terms.total.item() == pytest.approx(policy + 0.5 * value, rel=1e-6)
+    assert terms.entropy.item() == pytest.approx(log6, rel=1e-6)
+    terms.total.backward()
+    # the critic learns only from the value loss (advantages are detached)
+    assert torch.allclose(values.grad, -0.5 * torch.tensor([3.94, 3.0]))
+    # truncated: bootstrap with V_T = 2 -> R = [-0.01 + .99 * (5 + .99 * 2), 5 + .99 * 2]
+    t = a3c_loss(logits.detach(), values.detach(), actions, rewards, 2.0)
+    r1 = 5 + 0.99 * 2
+    assert t.value.item() == pytest.approx(0.5 * ((-0.01 + 0.99 * r1 - 1) ** 2 + (r1 - 2) ** 2), rel=1e-6)
+
+
+def test_batched_loss_equals_sum_of_per_rollout_losses():
+    g = torch.Generator().manual_seed(0)
+    lengths, t = [5, 1, 3, 5], 5
+    mask = torch.arange(t)[None] < torch.tensor(lengths)[:, None]
+    logits = torch.randn(4, t, 6, generator=g, requires_grad=True)
+    values = torch.randn(4, t, generator=g, requires_grad=True)
+    actions = torch.randint(0, 6, (4, t), generator=g)
+    rewards = torch.randn(4, t, generator=g)
+    bootstrap = torch.tensor([0.0, 1.5, -0.3, 0.0])
+    # padding holds garbage: it must not matter
+    batched = batched_a3c_loss(logits, values, actions, rewards.masked_fill(~mask, 99.0), mask, bootstrap,
+                               gamma=0.9, tau=0.7)
+    batched.total.backward()
+    grads = (logits.grad.clone(), values.grad.clone())
+    logits.grad = values.grad = None
+    terms = [a3c_loss(logits[i, :n], values[i, :n], actions[i, :n], rewards[i, :n], bootstrap[i], gamma=0.9,
+                      tau=0.7) for i, n in enumerate(lengths)]
+    total = sum(x.total for x in terms)
+    total.backward()
+    assert batched.total.item() == pytest.approx(total.item(), rel=1e-6)
+    assert batched.policy.item() == pytest.approx(sum(x.policy.item() for x in terms), rel=1e-6)
+    assert batched.value.item() == pytest.approx(sum(x.value.item() for x in terms), rel=1e-6)
+    assert torch.allclose(grads[0], logits.grad, atol=1e-6) and torch.allclose(grads[1], values.grad, atol=1e-6)
+    assert (grads[0][~mask] == 0).all() and (grads[1][~mask] == 0).all()
+
+
+# ---------------------------------------------------------------------- workers' pieces
+@pytest.fixture(scope="module")
+def ds(synthetic_dataset):
+    from toolkit.offline.dataset import open_dataset
+
+    return open_dataset(synthetic_dataset, splits=("train", "val"))
+
+
+def _actor(model, ds, seed=0, envs=1):
+    from toolkit.env import OfflineNavEnv
+
+    return VecActor(model, ds, [OfflineNavEnv(ds, "train", copy_observations=False) for _ in range(envs)], seed)
+
+
+def _contiguous_loss(model, ds, r, fcfg):
+    """The pre-batching reference: one rollout as one row of T + L - 1 frames, ``a3c_loss``."""
+    from toolkit.models.inputs import gather
+
+    frames = np.concatenate([r.windows[0], r.windows[1:, -1]])  # (T + L - 1,)
+    obs = gather(ds, frames[None], np.array([r.target]))
+    state = (torch.zeros(2, 1, model.config.hidden),) * 2 if r.state is None else (r.state[0][:, None],
+                                                                                   r.state[1][:, None])
+    logits, values, _ = model.policy(model.represent(obs), torch.from_numpy(r.prev_actions)[None], obs.target, state)
+    return a3c_loss(logits[0], values[0], torch.from_numpy(r.actions), torch.from_numpy(r.rewards), r.bootstrap,
+                    fcfg.gamma, fcfg.tau, fcfg.entropy_beta, fcfg.value_coef), logits[0], values[0]
+
+
+def test_rollout_recompute_equals_stepwise_acting(ds):
+    cfg = ModelConfig.for_dataset(ds, **SMALL)
+    model = worker_model(cfg, "fp32")
+    with torch.no_grad():
+        model.policy_net.actor.bias[5] = -30.0  # never Done: rollouts run their full length
+    actor = _actor(model, ds, envs=3)
+    first, _ = actor.rollout(4)  # starts at the episodes' start: windows padded with -1
+    second, _ = actor.rollout(7)  # starts mid-episode: history before its start, LSTM state carried
+    assert len(first) == len(second) == 3 and all(r.num_steps == 4 for r in first)
+    assert all((r.windows[0, : cfg.seq_len - 1] == -1).all() for r in first)
+    assert all(r.windows.shape == (7, cfg.seq_len) and (r.windows >= 0).all() for r in second)
+    assert all(r.state[0].abs().sum() > 0 for r in second)
+    for batch in (first, second):
+        logits, values, mask = recompute(model, ds, batch)  # all 3 envs in one pass
+        assert mask.all()
+        for i, r in enumerate(batch):
+            assert torch.allclose(logits[i], r.logits, atol=1e-5), (logits[i] - r.logits).abs().max()
+            assert torch.allclose(values[i], r.values, atol=1e-5)
+        # the bootstrap (one batched pass after the last step) is the next batch's first value
+        nxt = [r.values[0] for r in second]
+        assert [r.bootstrap for r in first] == pytest.approx([float(v) for v in nxt], abs=1e-5)
+
+
+def test_batched_multi_env_loss_equals_sum_of_single_env_losses(ds):
+    """Several envs, episodes ending inside the batch (rollouts of unequal lengths, one env
+    holding several), truncation: one batched recompute + masked loss == the sum of the
+    per-rollout A3C losses, each recomputed alone the pre-batching way; gradients too."""
+    from toolkit.env import OfflineNavEnv
+
+    cfg = ModelConfig.for_dataset(ds, **SMALL)
+    fcfg = FinetuneConfig()
+    model = worker_model(cfg, "fp32")
+    with torch.no_grad():
+        model.policy_net.actor.bias[5] = -0.5  # Done often: episodes end inside the batch
+    envs = [OfflineNavEnv(ds, "train", max_steps=m, copy_observations=False) for m in (3, 100, 100, 5)]
+    actor = VecActor(model, ds, envs, seed=1)
+    actor.rollout(2)  # the next batch starts mid-episode for some envs
+    rollouts, episodes = actor.rollout(8)
+    lengths = sorted(r.num_steps for r in rollouts)
+    assert len(rollouts) > len(envs) and lengths[0] < lengths[-1], lengths
+    assert any(r.truncated for r in rollouts) and any(r.terminated for r in rollouts)
+    assert sum(r.terminated or r.truncated for r in rollouts) == len(episodes)
+    assert sum(r.num_steps for r in rollouts) == 8 * len(envs)
+
+    batched = rollout_loss(model, ds, rollouts, fcfg)
+    model.zero_grad(set_to_none=True)
+    batched.total.backward()
+    grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad(set_to_none=True)
+    singles = [_contiguous_loss(model, ds, r, fcfg)[0] for r in rollouts]
+    sum(x.total for x in singles).backward()
+    assert batched.total.item() == pytest.approx(sum(x.total.item() for x in singles), rel=1e-5)
+    assert batched.value.item() == pytest.approx(sum(x.value.item() for x in singles), rel=1e-5)
+    assert batched.policy.item() == pytest.approx(sum(x.policy.item() for x in singles), rel=1e-5)
+    assert set(grads) == {n for n, p in model.named_parameters() if p.grad is not None}
+    for n, p in model.named_parameters():
+        if p.grad is not None:
+            assert torch.allclose(grads[n], p.grad, rtol=1e-4, atol=1e-6), n
+    # and the batched recompute of one rollout alone is the same as its contiguous row
+    r = max(rollouts, key=lambda r: r.num_steps)
+    assert single_rollout_loss(model, ds, r, fcfg).total.item() == pytest.approx(
+        _contiguous_loss(model, ds, r, fcfg)[0].total.item(), rel=1e-5)
+
+
+def test_flat_parameters_and_shared_adam_state_dict(ds):
+    cfg = ModelConfig.for_dataset(ds, **SMALL)
+    model = build_model(cfg, seed=0)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    flat = FlatParameters(model, share=True)
+    assert flat.data.is_shared() and len(list(model.parameters())) > 50
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())
+    assert all(p.data_ptr() >= flat.data.data_ptr() for p in model.parameters())
+    with torch.no_grad():
+        flat.data.add_(1.0)  # the parameters are views of the flat buffer
+    assert torch.equal(model.policy_net.actor.bias, before["policy_net.actor.bias"] + 1)
+    opt = SharedAdam(flat, lr=1e-3).share_memory()
+    opt.flat.grad = torch.randn_like(opt.flat)
+    opt.step()
+    sd = opt.state_dict()  # torch.optim.Adam(model.parameters())'s layout
+    ref = torch.optim.Adam(model.parameters(), lr=1e-3)
+    ref.load_state_dict(sd)
+    assert len(sd["state"]) == len(list(model.parameters())) and opt.num_updates() == 1
+    other = SharedAdam(FlatParameters(build_model(cfg, seed=1), share=True)).share_memory()
+    other.load_state_dict(sd)
+    assert other.num_updates() == 1 and other.param_groups[0]["lr"] == 1e-3
+    for key in ("exp_avg", "exp_avg_sq"):
+        assert torch.equal(other.state[other.flat][key], opt.state[opt.flat][key])
+        assert other.state[other.flat][key].is_shared()
+
+
+def test_gradient_hand_off_equals_update_by_hand(ds):
+    cfg = ModelConfig.for_dataset(ds, **SMALL)
+    fcfg = FinetuneConfig(dataset="x", max_grad_norm=1.0)  # small: clipping is exercised
+    shared = build_model(cfg, seed=0)
+    reference = copy.deepcopy(shared)
+    optimizer = SharedAdam(FlatParameters(shared, share=True), lr=1e-3).share_memory()
+    by_hand = torch.optim.Adam(reference.parameters(), lr=1e-3, foreach=False)
+    local = LocalModels(cfg, "fp32", "fp32")
+    actor = _actor(local.act, ds, seed=3, envs=2)
+    bc_before = {k: v.clone() for k, v in shared.bc_head.state_dict().items()}
+    for _ in range(3):  # several updates: a leftover or accumulated grad would show
+        local.sync(optimizer.flat.detach())
+        assert all(torch.equal(a, b) for a, b in zip(local.train.parameters(), reference.parameters()))
+        rollouts, _ = actor.rollout(5)
+        stats = update(local, optimizer, ds, rollouts, fcfg)
+        loss = rollout_loss(reference, ds, rollouts, fcfg)
+        by_hand.zero_grad(set_to_none=True)
+        loss.total.backward()
+        torch.nn.utils.clip_grad_norm_(reference.parameters(), 1.0)
+        by_hand.step()
+        assert stats["loss"] == loss.total.item()
+        for (name, a), b in zip(shared.named_parameters(), reference.parameters()):
+            assert torch.equal(a, b), name  # bit for bit
+    assert optimizer.num_updates() == 3
+    # with the behaviour-cloning prior the bc_head is part of the policy, so A3C trains it too
+    changed = any(not torch.equal(v, shared.bc_head.state_dict()[k]) for k, v in bc_before.items())
+    assert changed == cfg.bc_prior
+    # the hand-off copies: the shared grad is not the local flat grad
+    assert optimizer.flat.grad.data_ptr() != local.flat.grad.data_ptr()
+
+
+# ---------------------------------------------------------------------- --init
+@pytest.fixture(scope="module")
+def pretrained(ds, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("pre") / "pretrain.pt"
+    save_checkpoint(path, "pretrain", build_model(ModelConfig.for_dataset(ds, seq_len=2), seed=5), ds)
+    return path
+
+
+def test_init_loads_extractor_strictly(ds, pretrained):
+    model = model_from_pretrain(str(pretrained), ds, {}, seed=0)
+    state = load_checkpoint(pretrained)["model_state"]
+    assert model.config.seq_len == 2  # the architecture is the checkpoint's
+    for name, value in model.state_dict().items():
+        if name.startswith(("extractor.", "bc_head.")):
+            assert torch.equal(value, state[name]), name
+    assert not torch.equal(model.policy_net.actor.weight, state["policy_net.actor.weight"])
+
+
+def test_init_mismatch_is_one_line(ds, pretrained, tmp_path, capsys, synthetic_dataset):
+    ckpt = load_checkpoint(pretrained)
+    key = next(k for k in ckpt["model_state"] if k.startswith("extractor."))
+    del ckpt["model_state"][key]
+    bad = tmp_path / "bad.pt"
+    torch.save(ckpt, bad)
+    with pytest.raises(CrgnavError, match="extractor does not fit"):
+        model_from_pretrain(str(bad), ds, {}, seed=0)
+    for init, extra in ((bad, []), (pretrained, ["--model", "baseline"]), (pretrained, ["--seq-len", "4"])):
+        rc = main(["finetune", "--dataset", str(synthetic_dataset), "--init", str(init), "--out",
+                   str(tmp_path / "run"), *extra])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and err[0].startswith("toolkit finetune: error: --init"), err
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+# ---------------------------------------------------------------------- CLI runs
+def _finetune(args, env=None, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "toolkit", "finetune", *map(str, args)], cwd=REPO,
+                          capture_output=True, text=True, env={**os.environ, **(env or {})}, timeout=120, **kw)
+
+
+def _rows(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow
+def test_two_workers_then_resume_then_evaluate(synthetic_dataset, pretrained, tmp_path, capsys):
+    out = tmp_path / "run"
+    common = ["--dataset", synthetic_dataset, "--init", pretrained, "--out", out, "--workers", 2,
+              "--eval-every", 4, "--eval-episodes", 6, "--log-every", 2, "--num-steps", 8]
+    p = _finetune([*common, "--episodes", 8])
+    assert p.returncode == 0, p.stderr
+    assert {f.name for f in out.iterdir()} >= {"best.pt", "last.pt", "log.jsonl"}
+    last = load_checkpoint(out / "last.pt", kind="finetune")
+    assert 8 <= last["episodes"] <= 9 and last["steps"] > 0 and last["updates"] > 0
+    assert last["finetune_config"]["workers"] == 2 and last["model_config"]["seq_len"] == 2
+    rows = _rows(out)
+    val = [r for r in rows if r["kind"] == "val"]
+    # the initial validation, and at least one more (validation never blocks the workers, so a
+    # fast run may cross several --eval-every marks between two looks of the main process)
+    assert val[0]["episodes"] == 0 and val[0]["init"] and len(val) >= 2 and val[-1]["episodes"] >= 8
+    train = [r for r in rows if r["kind"] == "train"]
+    assert train and {"reward", "success", "length", "loss", "entropy", "sr_avg"} <= set(train[-1])
+    best = load_checkpoint(out / "best.pt", kind="finetune")
+    assert best["best_val_sr"] >= val[0]["sr"]
+
+    # the same command again refuses to overwrite the run (fails before spawning: in-process)
+    capsys.readouterr()
+    assert main(["finetune", *map(str, common), "--episodes", "8"]) == 2
+    assert "--resume" in capsys.readouterr().err
+
+    # --resume continues the counters, the optimizer and the log
+    p = _finetune([*common, "--episodes", 14, "--resume"])
+    assert p.returncode == 0, p.stderr
+    resumed = load_checkpoint(out / "last.pt", kind="finetune")
+    assert resumed["episodes"] >= 14 and resumed["steps"] > last["steps"]
+    assert resumed["updates"] > last["updates"]
+    steps = [s["step"] for s in resumed["optimizer_state"]["state"].values()]
+    assert max(steps) > max(s["step"] for s in last["optimizer_state"]["state"].values())
+    rows2 = _rows(out)
+    assert len(rows2) > len(rows) and not any(r.get("init") for r in rows2[len(rows):])
+
+    # the checkpoint is a `toolkit evaluate` agent
+    capsys.readouterr()
+    assert main(["evaluate", "--dataset", str(synthetic_dataset), "--split", "test", "--agent",
+                 str(out / "best.pt"), "--runs", "1"]) == 0
+    assert "SR" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["raise", "exit"])
+def test_worker_failure_is_reported_and_checkpoint_kept(synthetic_dataset, tmp_path, how):
+    out = tmp_path / "run"
+    spec = "1:2" if how == "raise" else "1:2:exit"
+    p = _finetune(["--dataset", synthetic_dataset, "--out", out, "--workers", 2, "--episodes", 1000,
+                   "--eval-every", 1000, "--eval-episodes", 4, "--num-steps", 4],
+                  env={"CRGNAV_RL_FAIL": spec})
+    assert p.returncode == 1
+    lines = [line for line in p.stderr.splitlines() if line.startswith("toolkit finetune: error")]
+    assert len(lines) == 1 and "worker 1 died: " in lines[0], p.stderr
+    if how == "raise":
+        assert "RuntimeError: injected failure" in lines[0]
+        assert (out / "worker-1.traceback.txt").exists()
+    else:
+        assert "exit status 3" in lines[0]
+    last = load_checkpoint(out / "last.pt", kind="finetune")  # the step-0 checkpoint, intact
+    assert last["episodes"] == 0
+    assert not [f for f in out.iterdir() if f.name.startswith(".")]  # no temporary files left
+
+
+@pytest.mark.slow
+def test_ctrl_c_saves_and_exits_130(synthetic_dataset, tmp_path):
+    out = tmp_path / "run"
+    args = ["--dataset", synthetic_dataset, "--out", out, "--workers", 1, "--episodes", 100000,
+            "--eval-every", 100000, "--eval-episodes", 4, "--log-every", 1]
+    proc = subprocess.Popen([sys.executable, "-m", "toolkit", "finetune", *map(str, args)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        if (out / "log.jsonl").exists() and any(r["kind"] == "train" for r in _rows(out)):
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted; saved" in err
+    last = load_checkpoint(out / "last.pt", kind="finetune")
+    assert last["episodes"] >= 1
