@@ -64,29 +64,9 @@ class Samples:
         return h.hexdigest()[:16]
 
 
-def start_pool(dataset, split: str) -> list[tuple[int, list[tuple[int, np.ndarray]]]]:
-    """Per scene of ``split``: (scene index, [(target, candidate start states (global))]).
-
-    The same pool as ``OfflineNavEnv``: horizon-0 states with ``distance > 1`` (not a goal,
-    target reachable); scenes without any such pair are left out.
-    """
-    pool = []
-    for i in dataset.scene_indices(split):
-        s = dataset.scenes[i]
-        horizon0 = dataset.states[s.offset : s.stop, 3] == 0
-        pairs = []
-        for t in dataset.targets(i):
-            starts = np.flatnonzero(horizon0 & (dataset.distance[s.offset : s.stop, t] > 1))
-            if len(starts):
-                pairs.append((int(t), starts + s.offset))
-        if pairs:
-            pool.append((i, pairs))
-    return pool
-
-
 def sample_episodes(dataset, split: str, count: int, rng: np.random.Generator) -> np.ndarray:
     """(count, 3) int64 rows (scene index, start global id, target), drawn as the env does."""
-    pool = start_pool(dataset, split)
+    pool = dataset.start_pool(split)
     if not pool:
         raise CrgnavError(f"{dataset.path}: no {split} scene has a reachable target")
     rows = np.empty((count, 3), np.int64)

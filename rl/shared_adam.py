@@ -18,12 +18,13 @@ per-parameter Adam state were ~400 tensors. Now they are four.
 over the one flat parameter. Adam is elementwise, so one step over the flat buffer equals
 one ``torch.optim.Adam`` step over the model's parameters; the only difference is one step
 counter for all parameters (they are always stepped together). Parameters that A3C gives no
-gradient (the bc_head) get a zero gradient and zero moments, hence an update of exactly 0.
+gradient (the bc_head without ``bc_prior``) get a zero gradient and zero moments, hence an update of exactly 0.
 Its ``state_dict`` is written in the per-parameter layout of ``torch.optim.Adam(model.
 parameters())``, so checkpoints stay readable and portable, and ``load_state_dict`` reads it.
 The state is created eagerly so that it exists, and is shared, before the workers start;
-every worker's ``step()`` advances the one common Adam (Hogwild-style, no lock, as in
-ikostrikov/pytorch-a3c and SAVN).
+every worker's ``step()`` advances the one common Adam. Unlike ikostrikov/pytorch-a3c and
+SAVN, steps take a lock: see :meth:`SharedAdam.step` for the race it prevents. Rollouts and
+gradients stay fully asynchronous.
 """
 
 from __future__ import annotations
@@ -81,13 +82,34 @@ class SharedAdam(torch.optim.Adam):
         state["exp_avg_sq"] = torch.zeros_like(self.flat, memory_format=torch.preserve_format)
 
     def __getstate__(self) -> dict:  # pickled to the workers: the layout comes along
-        return {**super().__getstate__(), "flat": self.flat, "shapes": self.shapes, "numels": self.numels}
+        return {**super().__getstate__(), "flat": self.flat, "shapes": self.shapes, "numels": self.numels,
+                "_lock": getattr(self, "_lock", None)}
 
     def share_memory(self) -> SharedAdam:
-        """Move the state (two moments, step counter) into shared memory."""
+        """Move the state (two moments, step counter) into shared memory, and create the lock
+        that serializes steps across processes."""
+        import multiprocessing as mp
+
         for value in self.state[self.flat].values():
             value.share_memory_()
+        self._lock = mp.get_context("spawn").Lock()
         return self
+
+    @torch.no_grad()
+    def step(self, closure=None):  # type: ignore[override]
+        """One Adam step, under the shared lock when there is one.
+
+        Lock-free (Hogwild) Adam is unsafe with sparse gradients: between one worker's update
+        of the first moment and of the second, another worker can step with a first moment
+        that includes a gradient its second moment does not yet, and where the second moment
+        was ~0 (an embedding row, a category never seen so far) the step is m / eps: weights
+        jumped by O(100) within a few dozen 2-worker updates. The step is ~1% of an update.
+        """
+        lock = getattr(self, "_lock", None)
+        if lock is None:
+            return super().step(closure)
+        with lock:
+            return super().step(closure)
 
     def state_dict(self) -> dict:
         """``torch.optim.Adam(model.parameters())``'s layout: one entry per parameter."""

@@ -378,3 +378,30 @@ def test_ctrl_c_saves_and_exits_130(synthetic_dataset, tmp_path):
     assert "interrupted; saved" in err
     last = load_checkpoint(out / "last.pt", kind="finetune")
     assert last["episodes"] >= 1
+
+
+def _step_once(optimizer) -> None:
+    optimizer.flat.grad = torch.ones_like(optimizer.flat)
+    optimizer.step()
+
+
+def test_shared_adam_steps_are_serialized_across_processes():
+    """Lock-free Adam blows up on sparse gradients (a step between another worker's first- and
+    second-moment updates divides by eps), so steps take a lock shared by every worker."""
+    import time
+
+    import torch.multiprocessing as mp
+
+    from rl.shared_adam import FlatParameters, SharedAdam
+
+    model = torch.nn.Linear(3, 2)
+    optimizer = SharedAdam(FlatParameters(model, share=True), lr=1e-3).share_memory()
+    before = optimizer.flat.detach().clone()
+    with optimizer._lock:  # a step in progress elsewhere
+        child = mp.get_context("spawn").Process(target=_step_once, args=(optimizer,))
+        child.start()
+        time.sleep(1.5)
+        assert torch.equal(optimizer.flat.detach(), before)  # the child waits for the lock
+    child.join(timeout=60)
+    assert child.exitcode == 0
+    assert not torch.equal(optimizer.flat.detach(), before) and optimizer.num_updates() == 1

@@ -173,17 +173,7 @@ class OfflineNavEnv(gymnasium.Env):
             raise CrgnavError(f"{dataset.path} has no {split} scenes")
 
         # Start pool, precomputed: per scene, (target, candidate start states) pairs.
-        self._pool: list[tuple[int, list[tuple[int, np.ndarray]]]] = []
-        for i in self.scene_indices:
-            s = dataset.scenes[i]
-            horizon0 = dataset.states[s.offset : s.stop, 3] == 0
-            pairs = []
-            for t in dataset.targets(i):
-                starts = np.flatnonzero(horizon0 & (dataset.distance[s.offset : s.stop, t] > 1))
-                if len(starts):
-                    pairs.append((int(t), starts + s.offset))
-            if pairs:
-                self._pool.append((i, pairs))
+        self._pool = dataset.start_pool(split)
         self._episodes = dataset.episodes.get(split)
 
         # Read-only views: an observation is array[s], nothing else happens per step.

@@ -24,10 +24,17 @@ from pathlib import Path
 from toolkit.errors import CrgnavError
 
 # Budgets per preset: small enough for the smoke quick start to finish in ~10 minutes.
+# A3C fine-tunes at 1e-5, not the paper's 1e-4 (which is toolkit finetune's default): measured
+# on smoke from the same pretrained checkpoint with 2 workers, 1e-4 took the validation SR
+# from the behaviour-cloning 20% to 1% within 20 updates, 1e-5 raised it to 22-23% by
+# episodes 100-200 (best.pt keeps the best validation SR).
 BUDGETS = {
-    "smoke": {"pretrain_episodes": 2000, "pretrain_epochs": 4, "finetune_episodes": 400, "runs": 3},
-    "standard": {"pretrain_episodes": 6000, "pretrain_epochs": 6, "finetune_episodes": 20000, "runs": 5},
-    "paper": {"pretrain_episodes": 20000, "pretrain_epochs": 8, "finetune_episodes": 200000, "runs": 5},
+    "smoke": {"pretrain_episodes": 2000, "pretrain_epochs": 4, "finetune_episodes": 300,
+              "finetune_lr": 1e-5, "eval_every": 100, "runs": 3},
+    "standard": {"pretrain_episodes": 6000, "pretrain_epochs": 6, "finetune_episodes": 20000,
+                 "finetune_lr": 1e-5, "eval_every": 1000, "runs": 5},
+    "paper": {"pretrain_episodes": 20000, "pretrain_epochs": 8, "finetune_episodes": 200000,
+              "finetune_lr": 1e-5, "eval_every": 10000, "runs": 5},
 }
 
 
@@ -40,6 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pretrain-episodes", type=int, help="expert trajectories for pretraining")
     p.add_argument("--pretrain-epochs", type=int, help="pretraining epochs")
     p.add_argument("--finetune-episodes", type=int, help="A3C training episodes")
+    p.add_argument("--finetune-lr", type=float, help="A3C learning rate (default 1e-5, see toolkit/quickstart.py)")
     p.add_argument("--runs", type=int, help="evaluation runs per agent")
     p.add_argument("--no-figures", action="store_true", help="skip toolkit visualize")
 
@@ -77,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
         _stage("finetune", ["finetune", "--dataset", str(dataset), "--init", str(pre / "best.pt"),
                             "--out", str(fine), "--seed", seed, "--workers", str(args.workers),
                             "--episodes", str(budget["finetune_episodes"]),
+                            "--lr", str(budget["finetune_lr"]), "--eval-every", str(budget["eval_every"]),
                             *(["--resume"] if (fine / "last.pt").exists() else [])])
     table = evaluate_all(dataset, out, {"Random": "random", "Pretrained (behaviour cloning)": str(pre / "best.pt"),
                                         "CRG-TSR (pretrained + A3C)": str(fine / "best.pt")},

@@ -89,6 +89,27 @@ class OfflineDataset:
         s = self.scenes[scene_index]
         return np.flatnonzero(self.goal[s.offset : s.stop].any(axis=0))
 
+    def start_pool(self, split: str) -> list[tuple[int, list[tuple[int, np.ndarray]]]]:
+        """Where training episodes may start, per scene of ``split``: (scene index,
+        [(target, candidate start states as global ids)]).
+
+        The literature's rule: a target category with a goal in the scene, a start with
+        horizon 0 that is not a goal and from which the target is reachable (distance > 1).
+        Scenes without any such pair are left out.
+        """
+        pool = []
+        for i in self.scene_indices(split):
+            s = self.scenes[i]
+            horizon0 = self.states[s.offset : s.stop, 3] == 0
+            pairs = []
+            for t in self.targets(i):
+                starts = np.flatnonzero(horizon0 & (self.distance[s.offset : s.stop, t] > 1))
+                if len(starts):
+                    pairs.append((int(t), starts + s.offset))
+            if pairs:
+                pool.append((i, pairs))
+        return pool
+
     def graph(self, scene_index: int):
         """The scene's state graph as a networkx DiGraph over local state ids.
 
