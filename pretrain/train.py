@@ -28,6 +28,9 @@ lr 1e-3 -> 0.441, 0.481, 0.476, 0.358 (val loss rising after epoch 3: overfits t
 rooms); lr 3e-4 -> 0.517, 0.501 (epochs 1-2; the run was cut short by CPU contention).
 Majority class (MoveAhead) is 0.388, chance 1/6. Default: 3e-4 (better from the first epoch,
 less overfitting). 1e-4 and 1e-5 were not measured in time.
+With 2000 trajectories (11,425 samples; the default), 4 epochs at 3e-4 reach val accuracy
+0.52 (epoch 3) in about 2 minutes on 2 idle cores, and the behaviour-cloning agent scores
+20% SR on smoke val (random: 8%), 25% on test (random: 5.7%).
 """
 
 from __future__ import annotations
@@ -81,7 +84,7 @@ class PretrainConfig:
     """matmul precision (auto: bf16 on CPUs with AMX)"""
     trajectories: str = field(default="expert", metadata={"choices": TRAJECTORY_KINDS})
     """training trajectories: expert paths, or random walks labelled by the expert"""
-    episodes: int = 300
+    episodes: int = 2000
     """training trajectories (episodes) drawn from the train scenes"""
     val_episodes: int = 200
     """validation trajectories (expert) drawn from the val scenes"""
