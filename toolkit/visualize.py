@@ -743,23 +743,28 @@ def run(args: argparse.Namespace) -> int:
         skip("adjacency", reason)
     else:
         done("adjacency", info)
-    if baseline or "temporal" not in maps:
-        skip("temporal_attention", "the Baseline has no attention modules" if baseline
-             else "temporal attention is disabled in this checkpoint (temporal=False)")
+    def unavailable(module: str) -> str | None:
+        """Why a module's attention figure cannot be drawn, or None."""
+        if baseline:
+            return "the Baseline has no attention modules"
+        if module not in maps:
+            return f"{module} attention is disabled in this checkpoint ({module}=False)"
+        return None
+
+    if reason := unavailable("temporal"):
+        skip("temporal_attention", reason)
     else:
         fig_temporal(maps, present_now, cfg.seq_len, step_valid, "Temporal attention: " + ep_title,
                      out / "temporal_attention.png", args.dpi)
         done("temporal_attention")
-    if baseline or "spatial" not in maps:
-        skip("spatial_attention", "the Baseline has no attention modules" if baseline
-             else "spatial attention is disabled in this checkpoint (spatial=False)")
+    if reason := unavailable("spatial"):
+        skip("spatial_attention", reason)
     else:
         fig_spatial(maps, present_now, cfg.seq_len, step_valid, "Spatial attention: " + ep_title,
                     out / "spatial_attention.png", args.dpi)
         done("spatial_attention")
-    if baseline or "region" not in maps:
-        skip("region_attention", "the Baseline has no attention modules" if baseline
-             else "region attention is disabled in this checkpoint (region=False)")
+    if reason := unavailable("region"):
+        skip("region_attention", reason)
     else:
         source = fig_region(ds, maps, att_ep, args.steps, args.image_size, ep_title,
                             out / "region_attention.png", args.dpi)

@@ -159,12 +159,14 @@ def build_scene(task: SceneTask, cfg: BuildConfig, parts_dir: Path) -> dict:
 def sample_episodes(states, goal, dist, count: int, seed) -> np.ndarray:
     """Fixed evaluation episodes: a reachable target of the scene, a horizon-0 start that
     is not already a success. Rows: start (local id), target, L_opt."""
+    from toolkit.offline.graph import episode_starts
+
     rng = np.random.default_rng(seed)
     targets = np.flatnonzero(goal.any(axis=0))
     rows = []
     for _ in range(count):
         target = int(rng.choice(targets))
-        starts = np.flatnonzero((states[:, 3] == 0) & (dist[:, target] > 1))
+        starts = episode_starts(states, dist[:, target])
         if len(starts) == 0:
             continue
         start = int(rng.choice(starts))
@@ -294,7 +296,9 @@ def build_dataset(cfg: BuildConfig, out: Path, workers: int = 1, shard: tuple[in
     wanted = {t.scene_id for t in plan}
     parts = finished_parts(parts_dir, wanted)
     todo = [t for t in plan if t.scene_id not in in_out and t.scene_id not in parts]
-    backbone = _backbone(cfg)  # fail fast on bad weights, before spawning workers
+    needs_assembly = bool(todo) or not out.exists() or force
+    # fail fast on bad weights, before spawning workers; a finished file needs no backbone
+    backbone = _backbone(cfg) if needs_assembly else None
     totals = dict.fromkeys(TIMING_KEYS, 0.0)
     states = 0
     started = time.perf_counter()
@@ -320,7 +324,7 @@ def build_dataset(cfg: BuildConfig, out: Path, workers: int = 1, shard: tuple[in
     finally:
         bar.close()
     wall = time.perf_counter() - started
-    if todo or not out.exists() or force:
+    if needs_assembly:
         _assemble_from(out, cfg, backbone, parts, in_out)
     done = len(in_out | set(parts))
     if not interrupted and done == len(plan):
@@ -415,6 +419,9 @@ def run(args: argparse.Namespace) -> int:
         done = f"{s['scenes']} of {s['planned']} scenes are in {out}; " if s else ""
         print(f"build-dataset: interrupted; {done}rerun the same command to continue")
         return 130
+    if summary["built_now"] == 0 and summary["scenes"] == summary["planned"]:
+        print(f"{summary['out']} is up to date: {summary['scenes']} scenes (--force rebuilds)")
+        return 0
     t = summary["timing_s"]
     split = ", ".join(f"{k} {v:.1f}s" for k, v in t.items())
     print(f"wrote {summary['out']}: {summary['scenes']} scenes "

@@ -93,17 +93,17 @@ class OfflineDataset:
         """Where training episodes may start, per scene of ``split``: (scene index,
         [(target, candidate start states as global ids)]).
 
-        The literature's rule: a target category with a goal in the scene, a start with
-        horizon 0 that is not a goal and from which the target is reachable (distance > 1).
-        Scenes without any such pair are left out.
+        A target category with a goal in the scene, starts by
+        :func:`toolkit.offline.graph.episode_starts`. Scenes without any such pair are left out.
         """
+        from toolkit.offline.graph import episode_starts
+
         pool = []
         for i in self.scene_indices(split):
             s = self.scenes[i]
-            horizon0 = self.states[s.offset : s.stop, 3] == 0
             pairs = []
             for t in self.targets(i):
-                starts = np.flatnonzero(horizon0 & (self.distance[s.offset : s.stop, t] > 1))
+                starts = episode_starts(self.states[s.offset : s.stop], self.distance[s.offset : s.stop, t])
                 if len(starts):
                     pairs.append((int(t), starts + s.offset))
             if pairs:

@@ -69,6 +69,13 @@ def grid_transitions(positions: np.ndarray) -> np.ndarray:
     return out.astype(np.int32)
 
 
+def episode_starts(states: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """Local ids where an episode for one target may start: horizon 0, not already a goal,
+    target reachable (``distance > 1``). Training episodes and the fixed evaluation episodes
+    both use this rule, the literature's."""
+    return np.flatnonzero((states[:, 3] == 0) & (distance > 1))
+
+
 def names(states: np.ndarray) -> list[str]:
     return [state_name(float(x), float(z), int(r), int(h)) for x, z, r, h in states]
 
