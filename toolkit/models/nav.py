@@ -258,7 +258,7 @@ class CRGTSR(nn.Module):
         # temporal attention: per node over the window, then SDGCN per frame
         h = z
         if cfg.temporal:
-            h = h + self.temporal_pos[:, None, :]
+            h = h + self.temporal_pos[:, None, :].to(h.dtype)
             for layer in self.temporal:
                 h, w = layer(h, key_mask, adj, return_maps)
             if return_maps:
@@ -268,7 +268,7 @@ class CRGTSR(nn.Module):
         if cfg.spatial:
             memory = h.permute(0, 1, 3, 2, 4).reshape(b * t * N, length, d)
             mem_mask = key_mask[:, :, None, :].expand(b, t, N, length).reshape(b * t * N, length)
-            hs = z[:, :, -1] + self.node_pos
+            hs = z[:, :, -1] + self.node_pos.to(z.dtype)
             for layer in self.spatial:
                 hs, w = layer(hs, memory, mem_mask, adj_cur, return_maps)
             if return_maps:
