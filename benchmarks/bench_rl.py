@@ -2,6 +2,7 @@
 
 Run: python benchmarks/bench_rl.py [--dataset datasets/build/smoke.h5] [--steps 1200]
     [--envs-per-worker 4] [--workers 1,2] [--precision auto] [--act-precision fp32]
+    [--extractor-chunk 32]
 Without --dataset (and without datasets/build/smoke.h5) a synthetic dataset with the smoke
 preset's dimensions (512 x 2 x 2 features, appearance 256) is written to a temporary folder.
 The workers are the real ones (:func:`rl.worker.worker_main`: batched acting over E envs,
@@ -47,7 +48,7 @@ def _forkserver_pid() -> int | None:
 
 
 def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precision: str,
-            act_precision: str) -> dict:
+            act_precision: str, chunk: int) -> dict:
     from rl.shared_adam import FlatParameters, SharedAdam
     from rl.train import FinetuneConfig
     from rl.worker import Progress, worker_context, worker_main
@@ -57,7 +58,7 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
     shared = build_model(model_cfg, seed=0)
     optimizer = SharedAdam(FlatParameters(shared, share=True)).share_memory()
     cfg = FinetuneConfig(dataset=str(dataset.path), workers=workers, num_steps=num_steps, envs_per_worker=envs,
-                         precision=precision, act_precision=act_precision)
+                         precision=precision, act_precision=act_precision, extractor_chunk=chunk)
     ctx = worker_context()
     q, stop = ctx.Queue(), ctx.Event()
     progress = Progress(ctx)
@@ -130,6 +131,8 @@ def main() -> None:
     parser.add_argument("--precision", default=None, help="recompute precision (default: toolkit finetune's)")
     parser.add_argument("--act-precision", default=None, help="acting precision (default: toolkit finetune's)")
     parser.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    parser.add_argument("--extractor-chunk", type=int, default=None,
+                        help="windows per chunk of the extractor backward (default: toolkit finetune's)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     from toolkit.offline.dataset import open_dataset
@@ -149,12 +152,13 @@ def main() -> None:
     envs = args.envs_per_worker or defaults.envs_per_worker
     precision = args.precision or defaults.precision
     act_precision = args.act_precision or defaults.act_precision
+    chunk = args.extractor_chunk or defaults.extractor_chunk
     dataset = open_dataset(path, splits=("train",)).share_memory()
     cores = os.cpu_count() or 1
     print(f"dataset {path}: features {dataset.feature_shape}, appearance {dataset.appearance_dim}, "
           f"{dataset.num_states} states; {cores} cores; {envs} envs per worker, num_steps {args.num_steps}, "
-          f"recompute precision {precision}, acting precision {act_precision}")
-    results = [measure(dataset, int(n), args.steps, args.num_steps, envs, precision, act_precision)
+          f"recompute precision {precision}, acting precision {act_precision}, extractor chunk {chunk}")
+    results = [measure(dataset, int(n), args.steps, args.num_steps, envs, precision, act_precision, chunk)
                for n in args.workers.split(",")]
     for r in results:
         mem = ", ".join(f"pss {m['pss']:.0f} / uss {m['uss']:.0f} / rss {m['rss']:.0f}" for m in r["worker_mem"])

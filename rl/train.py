@@ -88,10 +88,14 @@ class FinetuneConfig:
     entropy_beta: float = _help("entropy bonus weight", default=0.01)
     value_coef: float = _help("value loss weight", default=0.5)
     max_grad_norm: float = _help("clip each update's gradient norm to this", default=50.0)
-    precision: str = _help("matmul precision of the workers' rollout recompute (the backpropagated "
-                           "pass): fp32, bf16 or auto (bf16 on CPUs with AMX)", default="auto")
-    act_precision: str = _help("matmul precision of acting and validation: fp32, bf16 or auto (small-batch "
-                               "acting is fastest in fp32 on CPUs)", default="fp32")
+    extractor_chunk: int = _help("windows per chunk of the update's extractor backward: its activations "
+                                 "are held for this many windows at a time (peak memory), the gradient "
+                                 "is the same; 40 splits the usual 4 envs x 20 steps in two equal "
+                                 "shapes", default=40)
+    precision: str = _help("matmul precision of the extractor in the workers' update (the batched, "
+                           "backpropagated pass): fp32, bf16 or auto (bf16 on CPUs with AMX)", default="auto")
+    act_precision: str = _help("matmul precision of acting, validation and the update's policy (LSTM) pass: "
+                               "fp32, bf16 or auto (small batches are fastest in fp32 on CPUs)", default="fp32")
     eval_every: int = _help("validate on the fixed val episodes every this many episodes",
                             default=200)
     eval_episodes: int | None = _help("validate on only the first K val episodes", default=None)
@@ -101,7 +105,7 @@ class FinetuneConfig:
 
     def validate(self) -> FinetuneConfig:
         problems = []
-        for name in ("workers", "envs_per_worker", "num_steps", "eval_every", "log_every"):
+        for name in ("workers", "envs_per_worker", "num_steps", "eval_every", "log_every", "extractor_chunk"):
             if getattr(self, name) < 1:
                 problems.append(f"--{name.replace('_', '-')} must be at least 1")
         for name in ("episodes", "steps", "eval_episodes", "seq_len", "heads", "layers"):

@@ -85,6 +85,7 @@ class Rollout:
     values: Tensor  # (T,) acting values (for checks)
     terminated: bool
     truncated: bool
+    reps: Tensor | None = None  # (T, D) acting representations F (the update's policy pass input)
 
     @property
     def num_steps(self) -> int:
@@ -150,11 +151,11 @@ class VecActor:
         self.infos[e] = info
 
     def _forward(self, window: np.ndarray, targets: np.ndarray, prev: np.ndarray,
-                 state: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+                 state: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor], Tensor]:
         obs = gather(self.dataset, window, targets)  # (B, L) frames, one gather for all envs
         rep = self.model.represent(obs)  # (B, 1, D)
         logits, values, state = self.model.policy(rep, torch.from_numpy(prev)[:, None], obs.target, state)
-        return logits[:, 0], values[:, 0], state  # (B, 6), (B,)
+        return logits[:, 0], values[:, 0], state, rep[:, 0]  # (B, 6), (B,), (h, c), (B, D)
 
     def episode_stats(self, e: int) -> dict[str, Any]:
         info = self.infos[e]
@@ -177,6 +178,7 @@ class VecActor:
         rewards = np.zeros((num_steps, n), dtype=np.float32)
         logits_buf = torch.empty(num_steps, n, NUM_ACTIONS)
         values_buf = torch.empty(num_steps, n)
+        reps_buf: Tensor | None = None  # (T, E, D), allocated at the first step
         begin = [0] * n  # step where each env's open rollout began
         begin_state: list[tuple[Tensor, Tensor] | None] = [(start_state[0][:, e], start_state[1][:, e])
                                                            for e in range(n)]
@@ -186,7 +188,10 @@ class VecActor:
         episodes: list[dict[str, Any]] = []
         with torch.inference_mode():
             for t in range(num_steps):
-                logits, values, (h, c) = self._forward(self.window, self.targets, self.prev, self.state)
+                logits, values, (h, c), rep = self._forward(self.window, self.targets, self.prev, self.state)
+                if reps_buf is None:
+                    reps_buf = torch.empty(num_steps, n, rep.shape[-1])
+                reps_buf[t] = rep
                 drawn = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.generator)[:, 0]
                 windows[t], targets[t], prevs[t] = self.window, self.targets, self.prev
                 actions[t] = drawn.numpy()
@@ -226,8 +231,8 @@ class VecActor:
             bootstrap: list[float] = []
             if rows:
                 window, target, prev, h, c = zip(*rows, strict=True)
-                _, values, _ = self._forward(np.stack(window), np.array(target), np.array(prev),
-                                             (torch.stack(h, 1), torch.stack(c, 1)))
+                _, values, _, _ = self._forward(np.stack(window), np.array(target), np.array(prev),
+                                                (torch.stack(h, 1), torch.stack(c, 1)))
                 bootstrap = values.tolist()
         boot_truncated = iter(bootstrap[len(still_open):])
         rollouts = []
@@ -235,28 +240,31 @@ class VecActor:
             boot = next(boot_truncated) if truncated else 0.0
             rollouts.append(Rollout(windows[b:stop_at, e], int(targets[b, e]), prevs[b:stop_at, e],
                                     actions[b:stop_at, e], rewards[b:stop_at, e], boot, state,
-                                    logits_buf[b:stop_at, e], values_buf[b:stop_at, e], terminated, truncated))
+                                    logits_buf[b:stop_at, e], values_buf[b:stop_at, e], terminated, truncated,
+                                    reps_buf[b:stop_at, e]))
         for (e, b, stop_at, state), boot in zip(still_open, bootstrap, strict=False):
             rollouts.append(Rollout(windows[b:stop_at, e], int(targets[b, e]), prevs[b:stop_at, e],
                                     actions[b:stop_at, e], rewards[b:stop_at, e], boot, state,
-                                    logits_buf[b:stop_at, e], values_buf[b:stop_at, e], False, False))
+                                    logits_buf[b:stop_at, e], values_buf[b:stop_at, e], False, False,
+                                    reps_buf[b:stop_at, e]))
         return rollouts, episodes
 
 
-def recompute(model: NavModel, dataset, rollouts: list[Rollout]) -> tuple[Tensor, Tensor, Tensor]:
-    """Logits (S, T, 6), values (S, T) and mask (S, T) of S rollouts in one batched pass.
+def _packed_windows(rollouts: list[Rollout]) -> tuple[np.ndarray, np.ndarray]:
+    """The W = sum T_s windows (W, L) of all rollouts, packed, and each window's target (W,)."""
+    lengths = [r.num_steps for r in rollouts]
+    targets = np.repeat(np.array([r.target for r in rollouts], dtype=np.int64), lengths)
+    return np.concatenate([r.windows for r in rollouts]), targets
 
-    ``represent`` sees the W = sum T_s windows of all rollouts packed as one (W, L) batch
-    (each step's output depends on its own window only, so nothing is padded there); its
-    output is scattered into (S, T, D), T the longest rollout, for ``policy``, which runs from
-    each rollout's stored start state (zeros for a rollout that starts an episode).
+
+def policy_pass(model: NavModel, rollouts: list[Rollout], rep: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Logits (S, T, 6), values (S, T) and mask (S, T) of S rollouts from their packed
+    representations ``rep`` (W, D): scattered into (S, T, D), T the longest rollout, the
+    policy runs from each rollout's stored start state (zeros for one that starts an episode).
     """
     lengths = torch.tensor([r.num_steps for r in rollouts])
     s, t = len(rollouts), int(lengths.max())
     mask = torch.arange(t)[None, :] < lengths[:, None]  # (S, T)
-    targets = np.array([r.target for r in rollouts], dtype=np.int64)
-    obs = gather(dataset, np.concatenate([r.windows for r in rollouts]), np.repeat(targets, lengths.numpy()))
-    rep = model.represent(obs)[:, 0]  # (W, D)
     padded = rep.new_zeros(s * t, rep.shape[-1]).index_copy(0, mask.flatten().nonzero()[:, 0], rep)
     prev = torch.full((s, t), NO_ACTION, dtype=torch.int64)
     prev[mask] = torch.from_numpy(np.concatenate([r.prev_actions for r in rollouts]))
@@ -264,13 +272,21 @@ def recompute(model: NavModel, dataset, rollouts: list[Rollout]) -> tuple[Tensor
     zeros = torch.zeros(layers, hidden)
     h = torch.stack([zeros if r.state is None else r.state[0] for r in rollouts], 1)  # (layers, S, H)
     c = torch.stack([zeros if r.state is None else r.state[1] for r in rollouts], 1)
-    logits, values, _ = model.policy(padded.view(s, t, -1), prev, torch.from_numpy(targets), (h, c))
+    targets = torch.tensor([r.target for r in rollouts], dtype=torch.int64)
+    logits, values, _ = model.policy(padded.view(s, t, -1), prev, targets, (h, c))
     return logits, values, mask
 
 
-def rollout_loss(model: NavModel, dataset, rollouts: list[Rollout], cfg: FinetuneConfig) -> LossTerms:
-    """The sum of the rollouts' A3C losses, from one batched recompute."""
-    logits, values, mask = recompute(model, dataset, rollouts)
+def recompute(model: NavModel, dataset, rollouts: list[Rollout]) -> tuple[Tensor, Tensor, Tensor]:
+    """Logits, values and mask of S rollouts in one batched pass (the reference form of the
+    update: ``represent`` over the W packed windows, each step's output depends on its own
+    window only, so nothing is padded there; then :func:`policy_pass`)."""
+    windows, targets = _packed_windows(rollouts)
+    rep = model.represent(gather(dataset, windows, targets))[:, 0]  # (W, D)
+    return policy_pass(model, rollouts, rep)
+
+
+def _losses(logits: Tensor, values: Tensor, mask: Tensor, rollouts: list[Rollout], cfg: FinetuneConfig) -> LossTerms:
     actions = torch.zeros(mask.shape, dtype=torch.int64)
     rewards = torch.zeros(mask.shape)
     actions[mask] = torch.from_numpy(np.concatenate([r.actions for r in rollouts]))
@@ -278,6 +294,44 @@ def rollout_loss(model: NavModel, dataset, rollouts: list[Rollout], cfg: Finetun
     bootstrap = torch.tensor([r.bootstrap for r in rollouts])
     return batched_a3c_loss(logits, values, actions, rewards, mask, bootstrap, cfg.gamma, cfg.tau,
                             cfg.entropy_beta, cfg.value_coef)
+
+
+def chunked_backward(model: NavModel, dataset, rollouts: list[Rollout], cfg: FinetuneConfig,
+                     policy_model: NavModel | None = None) -> LossTerms:
+    """The A3C loss and its gradients (accumulated into ``model``) with the extractor's
+    activations held for ``cfg.extractor_chunk`` windows at a time, not all W.
+
+    The policy pass starts from the representations F that acting already computed with the
+    same parameters (``Rollout.reps``, a leaf here); its backward gives dLoss/dF, which is then
+    pushed through ``represent`` chunk by chunk. The same gradient as backpropagating the
+    whole recompute (:func:`rollout_loss`) up to float summation order, for the same work (one
+    extractor forward + backward per window) and a fraction of the peak memory.
+
+    ``policy_model`` (default ``model``) runs the policy pass: the worker passes its acting
+    model (the same parameters at ``act_precision``). Measured on the 2-core CPU: a bf16
+    (oneDNN) LSTM pass over rollouts of ever-changing (S, T) shapes builds new kernels for
+    every shape, 100+ MB per worker and still growing after dozens of updates; the
+    extractor's chunks keep a few fixed shapes, so they stay in bf16.
+    """
+    windows, targets = _packed_windows(rollouts)
+    if any(r.reps is None for r in rollouts):
+        with torch.no_grad():
+            rep = model.represent(gather(dataset, windows, targets))[:, 0]
+    else:
+        rep = torch.cat([r.reps for r in rollouts])
+    rep = rep.detach().requires_grad_()
+    loss = _losses(*policy_pass(policy_model or model, rollouts, rep), rollouts, cfg)
+    loss.total.backward()
+    grad, chunk = rep.grad, max(int(cfg.extractor_chunk), 1)
+    for i in range(0, len(windows), chunk):
+        part = model.represent(gather(dataset, windows[i : i + chunk], targets[i : i + chunk]))[:, 0]
+        part.backward(grad[i : i + chunk])
+    return loss
+
+
+def rollout_loss(model: NavModel, dataset, rollouts: list[Rollout], cfg: FinetuneConfig) -> LossTerms:
+    """The sum of the rollouts' A3C losses, from one batched recompute (graph kept whole)."""
+    return _losses(*recompute(model, dataset, rollouts), rollouts, cfg)
 
 
 def single_rollout_loss(model: NavModel, dataset, rollout: Rollout, cfg: FinetuneConfig) -> LossTerms:
@@ -303,10 +357,9 @@ def hand_off_gradients(local: LocalModels, optimizer: SharedAdam, max_grad_norm:
 
 def update(local: LocalModels, optimizer: SharedAdam, dataset, rollouts: list[Rollout],
            cfg: FinetuneConfig) -> dict[str, float]:
-    """Steps 3-5: batched recompute, loss, backward, explicit hand-off, shared Adam step."""
-    loss = rollout_loss(local.train, dataset, rollouts, cfg)
+    """Steps 3-5: batched recompute with the chunked backward, explicit hand-off, shared Adam step."""
     local.flat.zero_grad()
-    loss.total.backward()
+    loss = chunked_backward(local.train, dataset, rollouts, cfg, policy_model=local.act)
     norm = hand_off_gradients(local, optimizer, cfg.max_grad_norm)
     optimizer.step()
     return {"loss": loss.total.item(), "policy_loss": loss.policy.item(), "value_loss": loss.value.item(),

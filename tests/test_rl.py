@@ -222,7 +222,9 @@ def test_flat_parameters_and_shared_adam_state_dict(ds):
 
 def test_gradient_hand_off_equals_update_by_hand(ds):
     cfg = ModelConfig.for_dataset(ds, **SMALL)
-    fcfg = FinetuneConfig(dataset="x", max_grad_norm=1.0)  # small: clipping is exercised
+    # small max norm: clipping is exercised; chunks of 3 of the 10 windows: the chunked
+    # extractor backward (several chunks, one ragged) against the whole recompute by hand
+    fcfg = FinetuneConfig(dataset="x", max_grad_norm=1.0, extractor_chunk=3)
     shared = build_model(cfg, seed=0)
     reference = copy.deepcopy(shared)
     optimizer = SharedAdam(FlatParameters(shared, share=True), lr=1e-3).share_memory()
@@ -232,17 +234,23 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
     bc_before = {k: v.clone() for k, v in shared.bc_head.state_dict().items()}
     for _ in range(3):  # several updates: a leftover or accumulated grad would show
         local.sync(optimizer.flat.detach())
-        assert all(torch.equal(a, b) for a, b in zip(local.train.parameters(), reference.parameters()))
+        assert all(torch.equal(a, b) for a, b in zip(local.train.parameters(), shared.parameters()))
         rollouts, _ = actor.rollout(5)
         stats = update(local, optimizer, ds, rollouts, fcfg)
         loss = rollout_loss(reference, ds, rollouts, fcfg)
         by_hand.zero_grad(set_to_none=True)
         loss.total.backward()
         torch.nn.utils.clip_grad_norm_(reference.parameters(), 1.0)
+        assert stats["loss"] == pytest.approx(loss.total.item(), rel=1e-6)
+        # the chunked extractor backward gives the whole recompute's gradient (summation order aside)
+        ref_grad = torch.cat([p.grad.flatten() for p in reference.parameters()])
+        torch.testing.assert_close(optimizer.flat.grad, ref_grad, rtol=1e-4, atol=1e-6 * float(ref_grad.abs().max()))
+        # the hand-off: shared Adam on the handed-off gradient == torch Adam on it, bit for bit
+        for p, g in zip(reference.parameters(), optimizer.flat.grad.split([p.numel() for p in reference.parameters()])):
+            p.grad.copy_(g.view_as(p))
         by_hand.step()
-        assert stats["loss"] == loss.total.item()
         for (name, a), b in zip(shared.named_parameters(), reference.parameters()):
-            assert torch.equal(a, b), name  # bit for bit
+            assert torch.equal(a, b), name
     assert optimizer.num_updates() == 3
     # with the behaviour-cloning prior the bc_head is part of the policy, so A3C trains it too
     changed = any(not torch.equal(v, shared.bc_head.state_dict()[k]) for k, v in bc_before.items())

@@ -1,0 +1,285 @@
+"""The paper's tables on our benchmark: every row trained and scored with the toolkit's own
+commands, for several seeds, written as markdown tables with mean (std) over seeds.
+
+    python experiments/paper_tables.py --dataset datasets/build/standard.h5 --seeds 0 1 2
+
+Tables (``--tables``, default all, in this order):
+- ``main``        Table 1: Random, Baseline, CRG-TSR without pre-training (A3C only),
+                  pre-training only (behaviour cloning), pre-training + A3C.
+- ``components``  Table 3: CRG / Temporal / Spatial / Region on and off.
+- ``graph``       Table 6: adjacency construction (learned CRG, distance, attention, recurrent).
+- ``seq_len``     Table 4: L in {1, 2, 4, 6, 8}.
+- ``pretraining`` supplementary Table: pre-training data from the expert, from random walks
+                  labelled by the expert, and none.
+
+Budget (``--budget``, see BUDGETS): on the 2-core CPU the ablation tables score the
+*pre-trained* (behaviour-cloning) agent of each variant, because a few minutes of A3C per row
+is far too little to separate architectures (the paper trains each row for 2M-6M episodes);
+the main and pre-training tables also fine-tune with A3C for a fixed number of steps.
+
+Every stage is the ordinary ``toolkit`` command with its own checkpoints, in
+``OUT/seed<S>/{pretrain,finetune}/<job>/``; scores in ``OUT/seed<S>/eval/<agent>.json``. A
+rerun skips finished stages and resumes interrupted ones, and shared rows (the full model
+appears in four tables) are trained once per seed. Jobs run table by table, each table for
+all seeds, so an interrupted campaign leaves whole tables behind. After every job
+``OUT/tables.md`` and ``OUT/tables.json`` are rewritten from whatever has finished (a row
+says over how many seeds it was averaged).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from toolkit.cli import main as toolkit_main
+from toolkit.errors import CrgnavError
+from toolkit.io import atomic_path, write_json
+from toolkit.metrics import aggregate_runs
+
+# Budgets. "cpu": what docs/results.md was measured with on 2 cores (about 45 minutes per seed);
+# "paper": the paper's scale, for a GPU cluster and days; "tiny": a check that the campaign runs.
+BUDGETS = {
+    "tiny": {"pretrain": ["--episodes", "40", "--epochs", "1", "--val-episodes", "20"],
+             "finetune_steps": 400, "eval_every": 20, "eval_episodes": 16},
+    "cpu": {"pretrain": ["--episodes", "2000", "--epochs", "3"],
+            "finetune_steps": 24000, "eval_every": 200, "eval_episodes": 96},
+    "paper": {"pretrain": ["--episodes", "20000", "--epochs", "8"],
+              "finetune_steps": 20_000_000, "eval_every": 10000, "eval_episodes": 0},
+}
+FINETUNE_LR_PRETRAINED = "1e-5"  # measured: 1e-4 erases the behaviour-cloning policy (toolkit/quickstart.py)
+FINETUNE_LR_SCRATCH = "1e-4"  # the paper's
+
+# pretraining jobs: key -> toolkit pretrain switches
+PRETRAIN: dict[str, list[str]] = {
+    "full": [],
+    "baseline": ["--model", "baseline"],
+    "none": ["--no-crg", "--no-temporal", "--no-spatial", "--no-region"],
+    "crg-only": ["--no-temporal", "--no-spatial", "--no-region"],
+    "tsr-only": ["--no-crg"],
+    "no-region": ["--no-region"],
+    "no-spatial": ["--no-spatial"],
+    "no-temporal": ["--no-temporal"],
+    "graph-distance": ["--graph", "distance"],
+    "graph-attention": ["--graph", "attention"],
+    "graph-recurrent": ["--graph", "recurrent"],
+    "L1": ["--seq-len", "1"],
+    "L2": ["--seq-len", "2"],
+    "L6": ["--seq-len", "6"],
+    "L8": ["--seq-len", "8"],
+    "random-walks": ["--trajectories", "random"],
+}
+# A3C jobs: key -> (pretraining job that initializes it, or None = from scratch; extra switches)
+FINETUNE: dict[str, tuple[str | None, list[str]]] = {
+    "full": ("full", []),
+    "scratch": (None, ["--model", "crg-tsr"]),
+    "baseline": ("baseline", []),
+    "random-walks": ("random-walks", []),
+}
+
+
+@dataclass(frozen=True)
+class Row:
+    label: str
+    agent: str  # "random", "bc:<pretrain job>" or "a3c:<finetune job>"
+    marks: tuple[str, ...] = ()  # extra leading cells (the components table's check marks)
+
+
+CHECK = "✓"
+TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
+    "main": ("Table 1: comparison of navigation models", (), [
+        Row("Random", "random"),
+        Row("Baseline (pre-training + A3C)", "a3c:baseline"),
+        Row("CRG-TSR without pre-training (A3C only)", "a3c:scratch"),
+        Row("CRG-TSR pre-training only (behaviour cloning)", "bc:full"),
+        Row("CRG-TSR (pre-training + A3C)", "a3c:full"),
+    ]),
+    "components": ("Table 3: components (behaviour-cloning agents)", ("CRG", "Temporal", "Spatial", "Region"), [
+        Row("none", "bc:none", ("", "", "", "")),
+        Row("CRG only", "bc:crg-only", (CHECK, "", "", "")),
+        Row("TSR only", "bc:tsr-only", ("", CHECK, CHECK, CHECK)),
+        Row("no Region", "bc:no-region", (CHECK, CHECK, CHECK, "")),
+        Row("no Spatial", "bc:no-spatial", (CHECK, CHECK, "", CHECK)),
+        Row("no Temporal", "bc:no-temporal", (CHECK, "", CHECK, CHECK)),
+        Row("full CRG-TSR", "bc:full", (CHECK, CHECK, CHECK, CHECK)),
+    ]),
+    "graph": ("Table 6: graph construction (behaviour-cloning agents)", (), [
+        Row("Distance", "bc:graph-distance"),
+        Row("Attention", "bc:graph-attention"),
+        Row("Recurrent", "bc:graph-recurrent"),
+        Row("CRG (learned E1, E2)", "bc:full"),
+    ]),
+    "seq_len": ("Table 4: sequence length L (behaviour-cloning agents)", (), [
+        Row("L = 1", "bc:L1"), Row("L = 2", "bc:L2"), Row("L = 4", "bc:full"),
+        Row("L = 6", "bc:L6"), Row("L = 8", "bc:L8"),
+    ]),
+    "pretraining": ("Supplementary table: pre-training data", (), [
+        Row("none (A3C only)", "a3c:scratch"),
+        Row("random walks, behaviour cloning", "bc:random-walks"),
+        Row("random walks + A3C", "a3c:random-walks"),
+        Row("expert (Dijkstra), behaviour cloning", "bc:full"),
+        Row("expert (Dijkstra) + A3C", "a3c:full"),
+    ]),
+}
+
+
+class Campaign:
+    def __init__(self, dataset: Path, out: Path, budget: dict, workers: int) -> None:
+        self.dataset, self.out, self.budget, self.workers = dataset, out, budget, workers
+        self.wall: dict[str, float] = {}
+
+    def _stage(self, name: str, argv: list[str]) -> None:
+        print(f"\n== {name}: toolkit {' '.join(argv)}", flush=True)
+        t0 = time.perf_counter()
+        code = toolkit_main(argv)
+        self.wall[name] = self.wall.get(name, 0.0) + time.perf_counter() - t0
+        if code != 0:
+            raise CrgnavError(f"{name} failed (exit status {code}); fix it and rerun to continue")
+
+    def pretrain_dir(self, seed: int, job: str) -> Path:
+        return self.out / f"seed{seed}" / "pretrain" / job
+
+    def finetune_dir(self, seed: int, job: str) -> Path:
+        return self.out / f"seed{seed}" / "finetune" / job
+
+    def eval_path(self, seed: int, agent: str) -> Path:
+        return self.out / f"seed{seed}" / "eval" / f"{agent.replace(':', '-')}.json"
+
+    def pretrain(self, seed: int, job: str) -> Path:
+        out = self.pretrain_dir(seed, job)
+        if not (out / "results.json").exists():
+            self._stage(f"pretrain {job} seed {seed}", [
+                "pretrain", "--dataset", str(self.dataset), "--out", str(out), "--seed", str(seed),
+                *self.budget["pretrain"], *PRETRAIN[job], *(["--resume"] if (out / "last.pt").exists() else [])])
+        return out / "best.pt"
+
+    def finetune(self, seed: int, job: str) -> Path:
+        init_job, extra = FINETUNE[job]
+        out = self.finetune_dir(seed, job)
+        if not (out / "results.json").exists():
+            init = ["--init", str(self.pretrain(seed, init_job))] if init_job else []
+            lr = FINETUNE_LR_PRETRAINED if init_job else FINETUNE_LR_SCRATCH
+            k = self.budget["eval_episodes"]
+            self._stage(f"finetune {job} seed {seed}", [
+                "finetune", "--dataset", str(self.dataset), "--out", str(out), "--seed", str(seed),
+                *init, *extra, "--lr", lr, "--workers", str(self.workers),
+                "--steps", str(self.budget["finetune_steps"]), "--eval-every", str(self.budget["eval_every"]),
+                *(["--eval-episodes", str(k)] if k else []),
+                *(["--resume"] if (out / "last.pt").exists() else [])])
+        return out / "best.pt"
+
+    def evaluate(self, seed: int, agent: str) -> None:
+        path = self.eval_path(seed, agent)
+        if path.exists():
+            return
+        kind, _, job = agent.partition(":")
+        spec = {"random": lambda: "random", "bc": lambda: str(self.pretrain(seed, job)),
+                "a3c": lambda: str(self.finetune(seed, job))}[kind]()
+        self._stage(f"evaluate {agent} seed {seed}", [
+            "evaluate", "--dataset", str(self.dataset), "--split", "test", "--agent", spec,
+            "--seed", str(seed), "--json", str(path)])
+
+
+# ---------------------------------------------------------------------- tables
+def _cell(mean: float | None, std: float | None, percent: bool) -> str:
+    if mean is None:
+        return "-"
+    return f"{100 * mean:.1f}({100 * std:.1f})" if percent else f"{mean:.3f}({std:.3f})"
+
+
+def row_result(out: Path, agent: str, seeds: list[int]) -> dict | None:
+    """Aggregate of ``agent`` over the seeds that have a score (None if none has)."""
+    runs, accs = [], []
+    kind, _, job = agent.partition(":")
+    for seed in seeds:
+        path = out / f"seed{seed}" / "eval" / f"{agent.replace(':', '-')}.json"
+        if not path.exists():
+            continue
+        data = json.loads(path.read_text())
+        runs.append({"overall": data["per_run"][0] | {"episodes": data["overall"]["episodes"],
+                                                       "episodes_l5": data["overall"]["episodes_l5"]},
+                     "per_room_type": {}})
+        pre = out / f"seed{seed}" / "pretrain" / job / "results.json"
+        if kind == "bc" and pre.exists():
+            accs.append(json.loads(pre.read_text())["best"]["val_accuracy"])
+    if not runs:
+        return None
+    agg = aggregate_runs(runs)["overall"]
+    agg["seeds"] = len(runs)
+    if accs:
+        mean = sum(accs) / len(accs)
+        agg["val_accuracy"] = mean
+        agg["val_accuracy_std"] = (sum((a - mean) ** 2 for a in accs) / (len(accs) - 1)) ** 0.5 if len(accs) > 1 else 0.0
+    return agg
+
+
+def write_tables(out: Path, seeds: list[int], names: list[str]) -> str:
+    parts, data = [], {}
+    for name in names:
+        title, mark_cols, rows = TABLES[name]
+        header = ["Method", *mark_cols, "Seeds", "SR (ALL)", "SPL (ALL)", "SR (L_opt>=5)", "SPL (L_opt>=5)", "Val acc"]
+        lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        data[name] = {}
+        for row in rows:
+            agg = row_result(out, row.agent, seeds)
+            data[name][row.label] = {"agent": row.agent, **(agg or {})}
+            if agg is None:
+                cells = ["0", "-", "-", "-", "-", "-"]
+            else:
+                acc = _cell(agg["val_accuracy"], agg["val_accuracy_std"], False) if "val_accuracy" in agg else "-"
+                cells = [str(agg["seeds"]), _cell(agg["sr"], agg["sr_std"], True), _cell(agg["spl"], agg["spl_std"], False),
+                         _cell(agg["sr_l5"], agg["sr_l5_std"], True), _cell(agg["spl_l5"], agg["spl_l5_std"], False), acc]
+            lines.append("| " + " | ".join([row.label, *row.marks, *cells]) + " |")
+        parts.append("\n".join(lines))
+    text = "\n\n".join(parts) + ("\n\nTest split; SR in %, SPL in [0, 1]; mean (sample std) over seeds, one "
+                                 "greedy evaluation per seed. Val acc: the pre-training action accuracy on "
+                                 "the validation rooms (behaviour-cloning rows).\n")
+    with atomic_path(out / "tables.md") as tmp:
+        tmp.write_text(text)
+    write_json(out / "tables.json", data)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dataset", type=Path, default=Path("datasets/build/standard.h5"))
+    p.add_argument("--out", type=Path, default=Path("runs/experiments"))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--tables", nargs="+", default=list(TABLES), choices=list(TABLES))
+    p.add_argument("--budget", default="cpu", choices=list(BUDGETS))
+    p.add_argument("--workers", type=int, default=2, help="A3C worker processes")
+    p.add_argument("--tables-only", action="store_true", help="only rewrite tables.md from finished runs")
+    args = p.parse_args(argv)
+    try:
+        if not args.dataset.exists():
+            raise CrgnavError(f"dataset {args.dataset} not found (toolkit build-dataset --preset standard)")
+        campaign = Campaign(args.dataset, args.out, BUDGETS[args.budget], args.workers)
+        started = time.perf_counter()
+        all_seeds = sorted({int(p.name[4:]) for p in args.out.glob("seed*") if p.name[4:].isdigit()} | set(args.seeds))
+        if not args.tables_only:
+            for name in args.tables:
+                for seed in args.seeds:
+                    for row in TABLES[name][2]:
+                        campaign.evaluate(seed, row.agent)
+                        write_tables(args.out, all_seeds, list(TABLES))
+        print(write_tables(args.out, all_seeds, list(TABLES)))
+        wall = (time.perf_counter() - started) / 60
+        log = args.out / "campaign.jsonl"
+        with log.open("a") as f:
+            f.write(json.dumps({"argv": sys.argv[1:], "minutes": round(wall, 2),
+                                "stage_minutes": {k: round(v / 60, 2) for k, v in campaign.wall.items()}}) + "\n")
+        print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
+        return 0
+    except CrgnavError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished stages are kept; rerun the same command to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
