@@ -1,0 +1,59 @@
+"""experiments/paper_tables.py: the aggregation over seeds, a real (tiny) campaign, bad input."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import paper_tables  # noqa: E402
+
+
+def _score(path: Path, sr: float, spl: float) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    run = {"sr": sr, "spl": spl, "sr_l5": sr / 2, "spl_l5": spl / 2, "episodes": 10, "episodes_l5": 4}
+    path.write_text(json.dumps({"per_run": [run], "overall": run}))
+
+
+def test_tables_average_over_the_seeds_that_finished(tmp_path):
+    for seed, (sr, acc) in enumerate([(0.2, 0.5), (0.4, 0.7)]):
+        _score(tmp_path / f"seed{seed}" / "eval" / "bc-full.json", sr, sr / 2)
+        pre = tmp_path / f"seed{seed}" / "pretrain" / "full"
+        pre.mkdir(parents=True)
+        (pre / "results.json").write_text(json.dumps({"best": {"val_accuracy": acc}}))
+    _score(tmp_path / "seed0" / "eval" / "random.json", 0.05, 0.01)
+    text = paper_tables.write_tables(tmp_path, [0, 1], list(paper_tables.TABLES))
+    data = json.loads((tmp_path / "tables.json").read_text())
+    full = data["seq_len"]["L = 4"]
+    assert full["seeds"] == 2 and full["sr"] == pytest.approx(0.3)
+    assert full["sr_std"] == pytest.approx(0.1414, abs=1e-3)  # sample std of 0.2 and 0.4
+    assert full["val_accuracy"] == pytest.approx(0.6)
+    assert data["main"]["Random"]["seeds"] == 1 and "val_accuracy" not in data["main"]["Random"]
+    assert data["seq_len"]["L = 8"] == {"agent": "bc:L8"}  # not run: no numbers
+    assert "| L = 4 | 2 | 30.0(14.1) | 0.150(0.071) | 15.0(7.1) | 0.075(0.035) | 0.600(0.141) |" in text
+    assert "| L = 8 | 0 | - |" in text
+    # the components table carries the check marks of the paper's Table 3
+    assert "| full CRG-TSR | ✓ | ✓ | ✓ | ✓ | 2 |" in text
+
+
+@pytest.mark.slow
+def test_a_tiny_campaign_runs_a_table_and_skips_it_when_rerun(smoke_dataset, tmp_path, capsys):
+    argv = ["--dataset", str(smoke_dataset), "--out", str(tmp_path), "--seeds", "0",
+            "--tables", "graph", "--budget", "tiny"]
+    assert paper_tables.main(argv) == 0
+    data = json.loads((tmp_path / "tables.json").read_text())
+    for row in data["graph"].values():
+        assert row["seeds"] == 1 and 0.0 <= row["sr"] <= 1.0 and 0.0 <= row["val_accuracy"] <= 1.0
+    assert (tmp_path / "seed0" / "pretrain" / "graph-recurrent" / "best.pt").exists()
+    capsys.readouterr()
+    assert paper_tables.main(argv) == 0  # everything finished: nothing is trained again
+    assert "== pretrain" not in capsys.readouterr().out
+
+
+def test_a_missing_dataset_is_one_line_and_status_2(tmp_path, capsys):
+    assert paper_tables.main(["--dataset", str(tmp_path / "nope.h5"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not found" in err[0]
