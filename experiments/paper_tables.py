@@ -4,8 +4,8 @@ commands, for several seeds, written as markdown tables with mean (std) over see
     python experiments/paper_tables.py --dataset datasets/build/standard.h5 --seeds 0 1 2
 
 Tables (``--tables``, default all, in this order):
-- ``main``        Table 1: Random, Baseline, CRG-TSR without pre-training (A3C only),
-                  pre-training only (behaviour cloning), pre-training + A3C.
+- ``main``        Table 1: Random, Baseline (behaviour cloning; + A3C), CRG-TSR without
+                  pre-training (A3C only), pre-training only (behaviour cloning), pre-training + A3C.
 - ``components``  Table 3: CRG / Temporal / Spatial / Region on and off.
 - ``graph``       Table 6: adjacency construction (learned CRG, distance, attention, recurrent).
 - ``seq_len``     Table 4: L in {1, 2, 4, 6, 8}.
@@ -40,7 +40,7 @@ from toolkit.errors import CrgnavError
 from toolkit.io import atomic_path, write_json
 from toolkit.metrics import aggregate_runs
 
-# Budgets. "cpu": what docs/results.md was measured with on 2 cores (about 45 minutes per seed);
+# Budgets. "cpu": what docs/results.md was measured with on 2 cores (about 41 minutes per seed);
 # "paper": the paper's scale, for a GPU cluster and days; "tiny": a check that the campaign runs.
 BUDGETS = {
     "tiny": {"pretrain": ["--episodes", "40", "--epochs", "1", "--val-episodes", "20"],
@@ -86,42 +86,46 @@ class Row:
     label: str
     agent: str  # "random", "bc:<pretrain job>" or "a3c:<finetune job>"
     marks: tuple[str, ...] = ()  # extra leading cells (the components table's check marks)
+    paper: str = "-"  # the paper's SR / SPL (ALL) for the row, after its full A3C training
 
 
 CHECK = "✓"
+PAPER_FULL = "80.0 / 0.456"  # CRG-TSR, 2M episodes after pre-training
 TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
     "main": ("Table 1: comparison of navigation models", (), [
-        Row("Random", "random"),
-        Row("Baseline (pre-training + A3C)", "a3c:baseline"),
-        Row("CRG-TSR without pre-training (A3C only)", "a3c:scratch"),
+        Row("Random", "random", paper="8.0 / 0.036"),
+        Row("Baseline pre-training only (behaviour cloning)", "bc:baseline"),
+        Row("Baseline (pre-training + A3C)", "a3c:baseline", paper="66.2 / 0.352"),
+        Row("CRG-TSR without pre-training (A3C only)", "a3c:scratch", paper="79.4 / 0.462 (6M episodes)"),
         Row("CRG-TSR pre-training only (behaviour cloning)", "bc:full"),
-        Row("CRG-TSR (pre-training + A3C)", "a3c:full"),
+        Row("CRG-TSR (pre-training + A3C)", "a3c:full", paper=PAPER_FULL),
     ]),
     "components": ("Table 3: components (behaviour-cloning agents)", ("CRG", "Temporal", "Spatial", "Region"), [
-        Row("none", "bc:none", ("", "", "", "")),
-        Row("CRG only", "bc:crg-only", (CHECK, "", "", "")),
-        Row("TSR only", "bc:tsr-only", ("", CHECK, CHECK, CHECK)),
-        Row("no Region", "bc:no-region", (CHECK, CHECK, CHECK, "")),
-        Row("no Spatial", "bc:no-spatial", (CHECK, CHECK, "", CHECK)),
-        Row("no Temporal", "bc:no-temporal", (CHECK, "", CHECK, CHECK)),
-        Row("full CRG-TSR", "bc:full", (CHECK, CHECK, CHECK, CHECK)),
+        Row("none", "bc:none", ("", "", "", ""), "66.2 / 0.352"),
+        Row("CRG only", "bc:crg-only", (CHECK, "", "", ""), "75.2 / 0.408"),
+        Row("TSR only", "bc:tsr-only", ("", CHECK, CHECK, CHECK), "76.4 / 0.452"),
+        Row("no Region", "bc:no-region", (CHECK, CHECK, CHECK, ""), "76.5 / 0.419"),
+        Row("no Spatial", "bc:no-spatial", (CHECK, CHECK, "", CHECK), "77.0 / 0.426"),
+        Row("no Temporal", "bc:no-temporal", (CHECK, "", CHECK, CHECK), "77.1 / 0.444"),
+        Row("full CRG-TSR", "bc:full", (CHECK, CHECK, CHECK, CHECK), PAPER_FULL),
     ]),
     "graph": ("Table 6: graph construction (behaviour-cloning agents)", (), [
-        Row("Distance", "bc:graph-distance"),
-        Row("Attention", "bc:graph-attention"),
-        Row("Recurrent", "bc:graph-recurrent"),
-        Row("CRG (learned E1, E2)", "bc:full"),
+        Row("Distance", "bc:graph-distance", paper="78.3 / 0.447"),
+        Row("Attention", "bc:graph-attention", paper="78.2 / 0.459"),
+        Row("Recurrent", "bc:graph-recurrent", paper="77.5 / 0.437"),
+        Row("CRG (learned E1, E2)", "bc:full", paper=PAPER_FULL),
     ]),
     "seq_len": ("Table 4: sequence length L (behaviour-cloning agents)", (), [
-        Row("L = 1", "bc:L1"), Row("L = 2", "bc:L2"), Row("L = 4", "bc:full"),
-        Row("L = 6", "bc:L6"), Row("L = 8", "bc:L8"),
+        Row("L = 1", "bc:L1", paper="77.2 / 0.449"), Row("L = 2", "bc:L2", paper="78.6 / 0.444"),
+        Row("L = 4", "bc:full", paper=PAPER_FULL),
+        Row("L = 6", "bc:L6", paper="77.9 / 0.447"), Row("L = 8", "bc:L8", paper="78.0 / 0.451"),
     ]),
     "pretraining": ("Supplementary table: pre-training data", (), [
-        Row("none (A3C only)", "a3c:scratch"),
+        Row("none (A3C only)", "a3c:scratch", paper="79.4 / 0.462 (6M episodes)"),
         Row("random walks, behaviour cloning", "bc:random-walks"),
-        Row("random walks + A3C", "a3c:random-walks"),
+        Row("random walks + A3C", "a3c:random-walks", paper="77.1 / 0.446"),
         Row("expert (Dijkstra), behaviour cloning", "bc:full"),
-        Row("expert (Dijkstra) + A3C", "a3c:full"),
+        Row("expert (Dijkstra) + A3C", "a3c:full", paper=PAPER_FULL),
     ]),
 }
 
@@ -135,7 +139,13 @@ class Campaign:
         print(f"\n== {name}: toolkit {' '.join(argv)}", flush=True)
         t0 = time.perf_counter()
         code = toolkit_main(argv)
-        self.wall[name] = self.wall.get(name, 0.0) + time.perf_counter() - t0
+        minutes = (time.perf_counter() - t0) / 60
+        self.wall[name] = self.wall.get(name, 0.0) + minutes
+        # one line per stage as it ends, so the wall time survives an interrupted campaign
+        self.out.mkdir(parents=True, exist_ok=True)
+        with (self.out / "campaign.jsonl").open("a") as f:
+            f.write(json.dumps({"stage": name, "minutes": round(minutes, 2), "exit": code,
+                                "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}) + "\n")
         if code != 0:
             raise CrgnavError(f"{name} failed (exit status {code}); fix it and rerun to continue")
 
@@ -220,7 +230,8 @@ def write_tables(out: Path, seeds: list[int], names: list[str]) -> str:
     parts, data = [], {}
     for name in names:
         title, mark_cols, rows = TABLES[name]
-        header = ["Method", *mark_cols, "Seeds", "SR (ALL)", "SPL (ALL)", "SR (L_opt>=5)", "SPL (L_opt>=5)", "Val acc"]
+        header = ["Method", *mark_cols, "Seeds", "SR (ALL)", "SPL (ALL)", "SR (L_opt>=5)", "SPL (L_opt>=5)", "Val acc",
+                  "Paper SR / SPL"]
         lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         data[name] = {}
         for row in rows:
@@ -232,11 +243,12 @@ def write_tables(out: Path, seeds: list[int], names: list[str]) -> str:
                 acc = _cell(agg["val_accuracy"], agg["val_accuracy_std"], False) if "val_accuracy" in agg else "-"
                 cells = [str(agg["seeds"]), _cell(agg["sr"], agg["sr_std"], True), _cell(agg["spl"], agg["spl_std"], False),
                          _cell(agg["sr_l5"], agg["sr_l5_std"], True), _cell(agg["spl_l5"], agg["spl_l5_std"], False), acc]
-            lines.append("| " + " | ".join([row.label, *row.marks, *cells]) + " |")
+            lines.append("| " + " | ".join([row.label, *row.marks, *cells, row.paper]) + " |")
         parts.append("\n".join(lines))
     text = "\n\n".join(parts) + ("\n\nTest split; SR in %, SPL in [0, 1]; mean (sample std) over seeds, one "
                                  "greedy evaluation per seed. Val acc: the pre-training action accuracy on "
-                                 "the validation rooms (behaviour-cloning rows).\n")
+                                 "the validation rooms (behaviour-cloning rows; the paper's: 0.971). Paper: its SR (%) / SPL on "
+                                 "AI2-THOR (ALL), every row after full A3C training (2M episodes unless noted).\n")
     with atomic_path(out / "tables.md") as tmp:
         tmp.write_text(text)
     write_json(out / "tables.json", data)
@@ -270,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         log = args.out / "campaign.jsonl"
         with log.open("a") as f:
             f.write(json.dumps({"argv": sys.argv[1:], "minutes": round(wall, 2),
-                                "stage_minutes": {k: round(v / 60, 2) for k, v in campaign.wall.items()}}) + "\n")
+                                "stage_minutes": {k: round(v, 2) for k, v in campaign.wall.items()}}) + "\n")
         print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
         return 0
     except CrgnavError as e:

@@ -33,8 +33,8 @@ def test_tables_average_over_the_seeds_that_finished(tmp_path):
     assert full["val_accuracy"] == pytest.approx(0.6)
     assert data["main"]["Random"]["seeds"] == 1 and "val_accuracy" not in data["main"]["Random"]
     assert data["seq_len"]["L = 8"] == {"agent": "bc:L8"}  # not run: no numbers
-    assert "| L = 4 | 2 | 30.0(14.1) | 0.150(0.071) | 15.0(7.1) | 0.075(0.035) | 0.600(0.141) |" in text
-    assert "| L = 8 | 0 | - |" in text
+    assert "| L = 4 | 2 | 30.0(14.1) | 0.150(0.071) | 15.0(7.1) | 0.075(0.035) | 0.600(0.141) | 80.0 / 0.456 |" in text
+    assert "| L = 8 | 0 | - | - | - | - | - | 78.0 / 0.451 |" in text  # not run: the paper's number only
     # the components table carries the check marks of the paper's Table 3
     assert "| full CRG-TSR | ✓ | ✓ | ✓ | ✓ | 2 |" in text
 
@@ -48,6 +48,9 @@ def test_a_tiny_campaign_runs_a_table_and_skips_it_when_rerun(smoke_dataset, tmp
     for row in data["graph"].values():
         assert row["seeds"] == 1 and 0.0 <= row["sr"] <= 1.0 and 0.0 <= row["val_accuracy"] <= 1.0
     assert (tmp_path / "seed0" / "pretrain" / "graph-recurrent" / "best.pt").exists()
+    log = [json.loads(line) for line in (tmp_path / "campaign.jsonl").read_text().splitlines()]
+    stages = {entry["stage"] for entry in log if "stage" in entry}  # wall time kept stage by stage
+    assert "pretrain graph-recurrent seed 0" in stages and "evaluate bc:full seed 0" in stages
     capsys.readouterr()
     assert paper_tables.main(argv) == 0  # everything finished: nothing is trained again
     assert "== pretrain" not in capsys.readouterr().out
