@@ -278,9 +278,10 @@ def main(argv: list[str] | None = None) -> int:
                         campaign.evaluate(seed, row.agent)
                         write_tables(args.out, all_seeds, list(TABLES))
         print(write_tables(args.out, all_seeds, list(TABLES)))
+        if args.tables_only:
+            return 0
         wall = (time.perf_counter() - started) / 60
-        log = args.out / "campaign.jsonl"
-        with log.open("a") as f:
+        with (args.out / "campaign.jsonl").open("a") as f:  # the whole run, after its stages' lines
             f.write(json.dumps({"argv": sys.argv[1:], "minutes": round(wall, 2),
                                 "stage_minutes": {k: round(v, 2) for k, v in campaign.wall.items()}}) + "\n")
         print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
