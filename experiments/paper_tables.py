@@ -133,14 +133,12 @@ TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
 class Campaign:
     def __init__(self, dataset: Path, out: Path, budget: dict, workers: int) -> None:
         self.dataset, self.out, self.budget, self.workers = dataset, out, budget, workers
-        self.wall: dict[str, float] = {}
 
     def _stage(self, name: str, argv: list[str]) -> None:
         print(f"\n== {name}: toolkit {' '.join(argv)}", flush=True)
         t0 = time.perf_counter()
         code = toolkit_main(argv)
         minutes = (time.perf_counter() - t0) / 60
-        self.wall[name] = self.wall.get(name, 0.0) + minutes
         # one line per stage as it ends, so the wall time survives an interrupted campaign
         self.out.mkdir(parents=True, exist_ok=True)
         with (self.out / "campaign.jsonl").open("a") as f:
@@ -282,8 +280,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         wall = (time.perf_counter() - started) / 60
         with (args.out / "campaign.jsonl").open("a") as f:  # the whole run, after its stages' lines
-            f.write(json.dumps({"argv": sys.argv[1:], "minutes": round(wall, 2),
-                                "stage_minutes": {k: round(v, 2) for k, v in campaign.wall.items()}}) + "\n")
+            f.write(json.dumps({"argv": sys.argv[1:], "minutes": round(wall, 2)}) + "\n")
         print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
         return 0
     except CrgnavError as e:
