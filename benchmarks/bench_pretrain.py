@@ -2,7 +2,7 @@
 
 One sample = one window of L frames -> one action label. A timed step is what
 ``pretrain.train`` does per batch: fancy-index the windows, ``gather`` the observations from
-the in-memory arrays, forward (represent + action head), cross-entropy, backward, clip, Adam.
+the in-memory arrays, forward (represent + action head), cross-entropy, backward, clip, fused AdamW.
 
     python benchmarks/bench_pretrain.py --dataset /tmp/smoke.h5 [--threads 2]
     python benchmarks/bench_pretrain.py            # synthetic arrays of the smoke dims
@@ -44,7 +44,7 @@ def measure(dataset, cfg: ModelConfig, batch: int, steps: int, repeats: int) -> 
 
     model = build_model(cfg, seed=0)
     params = [p for n, p in model.named_parameters() if not n.startswith("policy_net.")]
-    opt = torch.optim.Adam(params, lr=1e-3)
+    opt = torch.optim.AdamW(params, lr=1e-3, fused=True)  # as pretrain.train
     rng = np.random.default_rng(0)
     n = dataset.features.shape[0]
     windows = rng.integers(-1, n, size=(steps * batch, cfg.seq_len))
@@ -56,7 +56,7 @@ def measure(dataset, cfg: ModelConfig, batch: int, steps: int, repeats: int) -> 
         loss = F.cross_entropy(batch_logits(model, dataset, windows[mb], targets[mb]), labels[mb])
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        torch.nn.utils.clip_grad_norm_(params, 1.0, foreach=True)
         opt.step()
 
     step(0)

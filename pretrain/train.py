@@ -282,7 +282,8 @@ def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None 
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg, seed=cfg.seed)
     params = [p for n, p in model.named_parameters() if not n.startswith("policy_net.")]
-    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # fused: one pass over each parameter, no temporaries (measured ~5% more samples/s here)
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     steps_per_epoch = math.ceil(len(train) / cfg.batch_size)
     total_steps = steps_per_epoch * cfg.epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps))
@@ -323,7 +324,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None 
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True)
             optimizer.step()
             scheduler.step()
             loss_sum += loss.detach() * len(mb)

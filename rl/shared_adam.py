@@ -6,7 +6,7 @@ plumbing a handful of whole-buffer operations instead of a loop over ~120 tensor
 
 - the shared model is one shared-memory tensor (``FlatParameters(model, share=True)``);
 - a worker's sync is one ``local.data.copy_(shared)``;
-- the gradient hand-off is one copy of the flat gradient buffer;
+- the gradient hand-off is one explicit ``step_with(local_flat_grad)``;
 - the shared Adam steps one flat tensor, with its two moments one shared tensor each.
 
 It is also what lets workers start from a fork server (which shares the ~290 MB of private
@@ -14,8 +14,9 @@ memory that ``import torch`` costs each spawned interpreter): a fork server pass
 tensors as file descriptors over a socket, at most 256 per process, and the model plus the
 per-parameter Adam state were ~400 tensors. Now they are four.
 
-:class:`SharedAdam` is ``torch.optim.Adam`` (single-tensor implementation, ``foreach=False``)
-over the one flat parameter. Adam is elementwise, so one step over the flat buffer equals
+:class:`SharedAdam` is ``torch.optim.Adam`` (the fused implementation, ``fused=True``: one pass
+over the buffers and no temporaries, measured 5.8x faster than ``foreach=False`` on 8.9M
+parameters and one thread, 8.6 vs 49.8 ms per step) over the one flat parameter. Adam is elementwise, so one step over the flat buffer equals
 one ``torch.optim.Adam`` step over the model's parameters; the only difference is one step
 counter for all parameters (they are always stepped together). Parameters that A3C gives no
 gradient (the bc_head without ``bc_prior``) get a zero gradient and zero moments, hence an update of exactly 0.
@@ -68,14 +69,14 @@ class FlatParameters:
 class SharedAdam(torch.optim.Adam):
     """Adam (default lr 1e-4, the paper's) over a :class:`FlatParameters`' one buffer, with
     shared-memory state. Call :meth:`share_memory` in the main process before starting
-    workers. The flat parameter is ``self.flat`` (its ``.grad`` is set by the hand-off)."""
+    workers. The flat parameter is ``self.flat``; :meth:`step_with` steps it on a gradient."""
 
     def __init__(self, flat: FlatParameters, lr: float = 1e-4, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8, weight_decay: float = 0.0) -> None:
         self.flat = nn.Parameter(flat.data)  # the same storage as the model's parameters
         self.shapes, self.numels = flat.shapes, flat.numels
         super().__init__([self.flat], lr=lr, betas=betas, eps=eps, weight_decay=weight_decay,
-                         amsgrad=False, foreach=False, fused=False)
+                         amsgrad=False, fused=True)
         state = self.state[self.flat]  # Adam's own lazy initialization, done eagerly
         state["step"] = torch.tensor(0.0)
         state["exp_avg"] = torch.zeros_like(self.flat, memory_format=torch.preserve_format)
@@ -110,6 +111,21 @@ class SharedAdam(torch.optim.Adam):
             return super().step(closure)
         with lock:
             return super().step(closure)
+
+    def step_with(self, grad: Tensor) -> None:
+        """The gradient hand-off: one step on ``grad`` (P,), a worker's flat local gradient.
+
+        ``grad`` is bound as the shared parameter's ``.grad`` for this step only, then
+        unbound: nothing can accumulate into it behind the worker's back (the shared model is
+        never backpropagated), and no process holds a second P-sized gradient buffer.
+        """
+        if grad.shape != self.flat.shape:
+            raise ValueError(f"gradient of {grad.numel()} values for {self.flat.numel()} parameters")
+        self.flat.grad = grad
+        try:
+            self.step()
+        finally:
+            self.flat.grad = None
 
     def state_dict(self) -> dict:
         """``torch.optim.Adam(model.parameters())``'s layout: one entry per parameter."""

@@ -22,10 +22,10 @@ Per update (ALGO LOGIC):
    (detached) LSTM states, with a mask;
 4. :func:`rl.a3c.batched_a3c_loss`: the sum of the rollouts' A3C losses (masked), one
    ``backward`` on the local model, clip the gradient norm;
-5. hand-off: ONE copy of the local flat gradient into a buffer of the worker's own that
-   becomes the shared flat parameter's ``.grad`` (never the aliasing trick of pytorch-a3c's
-   ``ensure_shared_grads``, which silently accumulates once grads are zeroed to None), then
-   ``SharedAdam.step()`` on the shared buffer.
+5. hand-off: ``SharedAdam.step_with(local flat gradient)``: the gradient is bound to the shared
+   flat parameter for that one step and unbound after it (never the aliasing trick of
+   pytorch-a3c's ``ensure_shared_grads``, which silently accumulates once grads are zeroed
+   to None), so no worker holds a second copy of the gradient.
 
 The worker reports every update (and the episodes that ended in it) to the main process on
 a queue: ``("rollout", rank, update_stats, [episode_stats, ...])``; on an exception it sends
@@ -342,16 +342,15 @@ def single_rollout_loss(model: NavModel, dataset, rollout: Rollout, cfg: Finetun
 
 
 def hand_off_gradients(local: LocalModels, optimizer: SharedAdam, max_grad_norm: float) -> float:
-    """Clip the local gradients' norm, then copy the flat local gradient into the shared flat
-    parameter's ``.grad`` (a buffer of this process's own, allocated once). Parameters that
-    A3C gives no gradient (the bc_head, when ``bc_prior`` is off) hand over zeros, so Adam leaves them exactly as they
-    are. Returns the gradient norm before clipping.
+    """Clip the local gradients' norm, then step the shared Adam on the flat local gradient
+    (:meth:`rl.shared_adam.SharedAdam.step_with`: bound for that step only, no copy).
+    Parameters that A3C gives no gradient (the bc_head, when ``bc_prior`` is off) hand over
+    zeros, so Adam leaves them exactly as they are. Returns the gradient norm before clipping.
     """
-    norm = torch.nn.utils.clip_grad_norm_(local.train.parameters(), max_grad_norm)
-    shared = optimizer.flat
-    if shared.grad is None or shared.grad.data_ptr() == local.flat.grad.data_ptr():
-        shared.grad = torch.empty_like(local.flat.grad)
-    shared.grad.copy_(local.flat.grad)
+    grad = local.flat.grad
+    norm = torch.linalg.vector_norm(grad)  # the flat buffer: clip_grad_norm_'s rule in two ops
+    grad.mul_(torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0))
+    optimizer.step_with(grad)
     return float(norm)
 
 
@@ -361,7 +360,6 @@ def update(local: LocalModels, optimizer: SharedAdam, dataset, rollouts: list[Ro
     local.flat.zero_grad()
     loss = chunked_backward(local.train, dataset, rollouts, cfg, policy_model=local.act)
     norm = hand_off_gradients(local, optimizer, cfg.max_grad_norm)
-    optimizer.step()
     return {"loss": loss.total.item(), "policy_loss": loss.policy.item(), "value_loss": loss.value.item(),
             "entropy": loss.entropy.item(), "grad_norm": norm, "steps": sum(r.num_steps for r in rollouts),
             "rollouts": len(rollouts)}

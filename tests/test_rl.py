@@ -228,7 +228,7 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
     shared = build_model(cfg, seed=0)
     reference = copy.deepcopy(shared)
     optimizer = SharedAdam(FlatParameters(shared, share=True), lr=1e-3).share_memory()
-    by_hand = torch.optim.Adam(reference.parameters(), lr=1e-3, foreach=False)
+    by_hand = torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True)
     local = LocalModels(cfg, "fp32", "fp32")
     actor = _actor(local.act, ds, seed=3, envs=2)
     bc_before = {k: v.clone() for k, v in shared.bc_head.state_dict().items()}
@@ -244,9 +244,9 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
         assert stats["loss"] == pytest.approx(loss.total.item(), rel=1e-6)
         # the chunked extractor backward gives the whole recompute's gradient (summation order aside)
         ref_grad = torch.cat([p.grad.flatten() for p in reference.parameters()])
-        torch.testing.assert_close(optimizer.flat.grad, ref_grad, rtol=1e-4, atol=1e-6 * float(ref_grad.abs().max()))
+        torch.testing.assert_close(local.flat.grad, ref_grad, rtol=1e-4, atol=1e-6 * float(ref_grad.abs().max()))
         # the hand-off: shared Adam on the handed-off gradient == torch Adam on it, bit for bit
-        for p, g in zip(reference.parameters(), optimizer.flat.grad.split([p.numel() for p in reference.parameters()])):
+        for p, g in zip(reference.parameters(), local.flat.grad.split([p.numel() for p in reference.parameters()])):
             p.grad.copy_(g.view_as(p))
         by_hand.step()
         for (name, a), b in zip(shared.named_parameters(), reference.parameters()):
@@ -255,8 +255,8 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
     # with the behaviour-cloning prior the bc_head is part of the policy, so A3C trains it too
     changed = any(not torch.equal(v, shared.bc_head.state_dict()[k]) for k, v in bc_before.items())
     assert changed == cfg.bc_prior
-    # the hand-off copies: the shared grad is not the local flat grad
-    assert optimizer.flat.grad.data_ptr() != local.flat.grad.data_ptr()
+    # the hand-off binds the local gradient for its one step only: nothing is left to accumulate into
+    assert optimizer.flat.grad is None
 
 
 # ---------------------------------------------------------------------- --init

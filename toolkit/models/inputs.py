@@ -37,10 +37,19 @@ def gather(dataset: OfflineDataset, state_ids: np.ndarray, target: np.ndarray) -
         state_ids = state_ids[:, None]
     valid = state_ids >= 0
     idx = np.where(valid, state_ids, 0)
+    rows = torch.from_numpy(idx.reshape(-1))
+    padding = None if valid.all() else torch.from_numpy(~valid)
 
     def take(array: np.ndarray) -> torch.Tensor:
-        out = torch.from_numpy(np.asarray(array[idx], dtype=np.float32))
-        out[torch.from_numpy(~valid)] = 0.0
+        # torch's gather and float16 -> float32 conversion: 1 ms for a batch of 64 windows of
+        # the standard preset where numpy's fancy index + astype took 9 (no SIMD half casts)
+        if array.flags.writeable:  # torch.from_numpy views it (and warns on read-only arrays)
+            out = torch.from_numpy(array).index_select(0, rows).view(*idx.shape, *array.shape[1:])
+        else:
+            out = torch.from_numpy(array[idx])  # fancy indexing copies: a writeable array
+        out = out.to(torch.float32)
+        if padding is not None:
+            out[padding] = 0.0
         return out
 
     present = torch.from_numpy(dataset.present[idx] & valid[..., None])

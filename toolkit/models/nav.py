@@ -50,6 +50,8 @@ def node_features(obs: Observations) -> Tensor:
 
 def windows(x: Tensor, length: int) -> Tensor:
     """(B, T', ...) -> (B, T, L, ...): sliding windows along time (a view)."""
+    if x.shape[1] == length:  # T = 1, every batch of acting, pretraining and the A3C update:
+        return x.unsqueeze(1)  # a plain view; unfold's backward is a slow scatter-add
     w = x.unfold(1, length, 1)  # (B, T, ..., L)
     return w.movedim(-1, 2)
 
