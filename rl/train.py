@@ -79,7 +79,8 @@ class FinetuneConfig:
     workers: int = _help("worker processes (default: the number of CPU cores)",
                          default_factory=lambda: os.cpu_count() or 1)
     envs_per_worker: int = _help("environments each worker steps in lockstep and acts on in one batched "
-                                 "forward pass (A2C/PAAC-style batched A3C workers)", default=4)
+                                 "forward pass (A2C/PAAC-style batched A3C workers); 8 x 2 workers = "
+                                 "the paper's 16 episodes in flight", default=8)
     lr: float = _help("learning rate of the shared Adam (the paper's 1e-4)", default=1e-4)
     num_steps: int = _help("steps per rollout before an update (ends earlier at the episode's end)",
                            default=20)
@@ -90,7 +91,7 @@ class FinetuneConfig:
     max_grad_norm: float = _help("clip each update's gradient norm to this", default=50.0)
     extractor_chunk: int = _help("windows per chunk of the update's extractor backward: its activations "
                                  "are held for this many windows at a time (peak memory), the gradient "
-                                 "is the same; 40 splits the usual 4 envs x 20 steps in two equal "
+                                 "is the same; 40 splits the usual 8 envs x 20 steps in four equal "
                                  "shapes", default=40)
     precision: str = _help("matmul precision of the extractor in the workers' update (the batched, "
                            "backpropagated pass): fp32, bf16 or auto (bf16 on CPUs with AMX)", default="auto")
