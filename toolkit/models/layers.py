@@ -49,7 +49,7 @@ class MultiHeadAttention(nn.Module):
             tri = torch.ones(lq, lk, dtype=torch.bool, device=query.device).tril()
             mask = tri if mask is None else mask & tri
         weights = None
-        if torch.is_autocast_enabled(q.device.type) and h * max(lq, lk) <= 64:
+        if torch.is_autocast_enabled(q.device.type) and h * max(lq, lk) <= 32:
             out, weights = _block_attention(q, k, v, mask, need_weights)
         elif need_weights or torch.is_autocast_enabled(q.device.type):
             scores = (q @ k.transpose(-1, -2)).float() * (1.0 / math.sqrt(dh))  # (M, h, Lq, Lk)
