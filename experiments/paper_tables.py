@@ -52,6 +52,9 @@ BUDGETS = {
 }
 FINETUNE_LR_PRETRAINED = "1e-5"  # measured: 1e-4 erases the behaviour-cloning policy (toolkit/quickstart.py)
 FINETUNE_LR_SCRATCH = "1e-4"  # the paper's
+# docs/results.md ran A3C with 4 environments per worker (toolkit finetune's default then, now
+# 8); the learning rates above were chosen there, so the campaign keeps it for reproducibility
+ENVS_PER_WORKER = "4"
 
 # pretraining jobs: key -> toolkit pretrain switches
 PRETRAIN: dict[str, list[str]] = {
@@ -173,7 +176,7 @@ class Campaign:
             k = self.budget["eval_episodes"]
             self._stage(f"finetune {job} seed {seed}", [
                 "finetune", "--dataset", str(self.dataset), "--out", str(out), "--seed", str(seed),
-                *init, *extra, "--lr", lr, "--workers", str(self.workers),
+                *init, *extra, "--lr", lr, "--workers", str(self.workers), "--envs-per-worker", ENVS_PER_WORKER,
                 "--steps", str(self.budget["finetune_steps"]), "--eval-every", str(self.budget["eval_every"]),
                 *(["--eval-episodes", str(k)] if k else []),
                 *(["--resume"] if (out / "last.pt").exists() else [])])
