@@ -14,16 +14,17 @@ memory that ``import torch`` costs each spawned interpreter): a fork server pass
 tensors as file descriptors over a socket, at most 256 per process, and the model plus the
 per-parameter Adam state were ~400 tensors. Now they are four.
 
-:class:`SharedAdam` is ``torch.optim.Adam`` (the fused implementation, ``fused=True``: one pass
-over the buffers and no temporaries, measured 5.8x faster than ``foreach=False`` on 8.9M
-parameters and one thread, 8.6 vs 49.8 ms per step) over the one flat parameter. Adam is elementwise, so one step over the flat buffer equals
-one ``torch.optim.Adam`` step over the model's parameters; the only difference is one step
-counter for all parameters (they are always stepped together). Parameters that A3C gives no
-gradient (the bc_head without ``bc_prior``) get a zero gradient and zero moments, hence an update of exactly 0.
-Its ``state_dict`` is written in the per-parameter layout of ``torch.optim.Adam(model.
+:class:`SharedAdam` is ``torch.optim.Adam`` over the one flat parameter, in its fused
+implementation (``fused=True``: one pass over the buffers and no temporaries; 8.6 instead
+of 49.8 ms per step for 8.9M parameters on one thread, measured). Adam is elementwise, so
+one step over the flat buffer equals one ``torch.optim.Adam`` step over the model's
+parameters; the only difference is one step counter for all parameters (they are always
+stepped together). Parameters that A3C gives no gradient (the bc_head without
+``bc_prior``) get a zero gradient and zero moments, hence an update of exactly 0. Its
+``state_dict`` is written in the per-parameter layout of ``torch.optim.Adam(model.
 parameters())``, so checkpoints stay readable and portable, and ``load_state_dict`` reads it.
 The state is created eagerly so that it exists, and is shared, before the workers start;
-every worker's ``step()`` advances the one common Adam. Unlike ikostrikov/pytorch-a3c and
+every worker's ``step_with()`` advances the one common Adam. Unlike ikostrikov/pytorch-a3c and
 SAVN, steps take a lock: see :meth:`SharedAdam.step` for the race it prevents. Rollouts and
 gradients stay fully asynchronous.
 """
