@@ -12,8 +12,10 @@ environment step, learning included. Timing starts once every worker has reporte
 update (start-up excluded). Memory is read from /proc/PID/smaps_rollup every 0.5 s while the
 workers run, and the largest value of each process is reported: Pss (shared pages split
 between the processes that map them) and USS (private pages). "all processes" sums the
-main process, the fork server (when used) and the workers; the growth per extra worker is
-the difference of that sum between the largest and the smallest worker count.
+main process, the fork server (when used) and the workers in two ways: the sum of each
+process's own peak (an upper bound: as if every worker hit its update's peak at the same
+moment) and the peak of the sum (all processes read in the same sample). The growth per
+extra worker is the difference of each between the largest and the smallest worker count.
 """
 
 from __future__ import annotations
@@ -71,17 +73,22 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
     t0 = None
     counted = 0
     memory: dict[str, dict] = {}
+    peak_total = 0.0  # the largest total PSS of one sample (all processes read together)
     next_sample = 0.0
 
     def sample() -> None:
+        nonlocal peak_total
         pids = {f"worker{r}": p.pid for r, p in enumerate(procs)} | {"main": os.getpid()}
         if _forkserver_pid() is not None:
             pids["forkserver"] = _forkserver_pid()
+        total = 0.0
         for name, pid in pids.items():
             with contextlib.suppress(OSError):
                 m = smaps(pid)
+                total += m["pss"]
                 old = memory.get(name)
                 memory[name] = m if old is None else {k: max(old[k], m[k]) for k in m}
+        peak_total = max(peak_total, total)
 
     try:
         while True:
@@ -119,7 +126,8 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
     worker_mem = [memory[f"worker{r}"] for r in range(workers)]
     return {"workers": workers, "steps": counted, "seconds": elapsed, "steps_per_s": counted / elapsed,
             "worker_mem": worker_mem, "main_mem": memory["main"], "server_mem": memory.get("forkserver"),
-            "total_pss": sum(m["pss"] for m in memory.values()), "start_method": ctx.get_start_method()}
+            "total_pss": sum(m["pss"] for m in memory.values()), "peak_total_pss": peak_total,
+            "start_method": ctx.get_start_method()}
 
 
 def main() -> None:
@@ -167,11 +175,15 @@ def main() -> None:
         print(f"{r['workers']} worker(s) ({r['start_method']}): {r['steps_per_s']:.1f} env steps/s total, "
               f"{r['steps_per_s'] / used:.1f} per core ({r['steps']} steps in {r['seconds']:.1f} s); "
               f"worker MB (peak): {mem}; main pss {r['main_mem']['pss']:.0f}{server}; "
-              f"all processes pss {r['total_pss']:.0f}")
+              f"all processes pss {r['total_pss']:.0f} (sum of peaks), {r['peak_total_pss']:.0f} (peak of the sum)")
     if len(results) >= 2:
         a, b = results[0], results[-1]
-        extra = (b["total_pss"] - a["total_pss"]) / max(b["workers"] - a["workers"], 1)
-        print(f"memory per extra worker (growth of the total PSS): {extra:.0f} MB")
+        n = max(b["workers"] - a["workers"], 1)
+        extra = (b["total_pss"] - a["total_pss"]) / n
+        together = (b["peak_total_pss"] - a["peak_total_pss"]) / n
+        print(f"memory per extra worker (growth of the total PSS): {extra:.0f} MB from the sum of each "
+              f"process's peak (as if every worker peaked at once), {together:.0f} MB from the peak of "
+              f"the total")
 
 
 if __name__ == "__main__":
