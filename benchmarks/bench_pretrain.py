@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pretrain.train import batch_logits
+from pretrain.train import batch_logits, make_optimizer
 from toolkit.constants import NUM_ACTIONS, NUM_CATEGORIES
 from toolkit.models import ModelConfig, build_model
 
@@ -44,7 +44,7 @@ def measure(dataset, cfg: ModelConfig, batch: int, steps: int, repeats: int) -> 
 
     model = build_model(cfg, seed=0)
     params = [p for n, p in model.named_parameters() if not n.startswith("policy_net.")]
-    opt = torch.optim.AdamW(params, lr=1e-3, fused=True)  # as pretrain.train
+    opt = make_optimizer(params, lr=1e-3, weight_decay=0.0)
     rng = np.random.default_rng(0)
     n = dataset.features.shape[0]
     windows = rng.integers(-1, n, size=(steps * batch, cfg.seq_len))

@@ -94,17 +94,19 @@ class Row:
 
 CHECK = "✓"
 PAPER_FULL = "80.0 / 0.456"  # CRG-TSR, 2M episodes after pre-training
+PAPER_SCRATCH = "79.4 / 0.462 (6M episodes)"  # CRG-TSR without pre-training
+PAPER_BASELINE = "66.2 / 0.352"  # the Baseline (also Table 3's row without any component)
 TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
     "main": ("Table 1: comparison of navigation models", (), [
         Row("Random", "random", paper="8.0 / 0.036"),
         Row("Baseline pre-training only (behaviour cloning)", "bc:baseline"),
-        Row("Baseline (pre-training + A3C)", "a3c:baseline", paper="66.2 / 0.352"),
-        Row("CRG-TSR without pre-training (A3C only)", "a3c:scratch", paper="79.4 / 0.462 (6M episodes)"),
+        Row("Baseline (pre-training + A3C)", "a3c:baseline", paper=PAPER_BASELINE),
+        Row("CRG-TSR without pre-training (A3C only)", "a3c:scratch", paper=PAPER_SCRATCH),
         Row("CRG-TSR pre-training only (behaviour cloning)", "bc:full"),
         Row("CRG-TSR (pre-training + A3C)", "a3c:full", paper=PAPER_FULL),
     ]),
     "components": ("Table 3: components (behaviour-cloning agents)", ("CRG", "Temporal", "Spatial", "Region"), [
-        Row("none", "bc:none", ("", "", "", ""), "66.2 / 0.352"),
+        Row("none", "bc:none", ("", "", "", ""), PAPER_BASELINE),
         Row("CRG only", "bc:crg-only", (CHECK, "", "", ""), "75.2 / 0.408"),
         Row("TSR only", "bc:tsr-only", ("", CHECK, CHECK, CHECK), "76.4 / 0.452"),
         Row("no Region", "bc:no-region", (CHECK, CHECK, CHECK, ""), "76.5 / 0.419"),
@@ -124,7 +126,7 @@ TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
         Row("L = 6", "bc:L6", paper="77.9 / 0.447"), Row("L = 8", "bc:L8", paper="78.0 / 0.451"),
     ]),
     "pretraining": ("Supplementary table: pre-training data", (), [
-        Row("none (A3C only)", "a3c:scratch", paper="79.4 / 0.462 (6M episodes)"),
+        Row("none (A3C only)", "a3c:scratch", paper=PAPER_SCRATCH),
         Row("random walks, behaviour cloning", "bc:random-walks"),
         Row("random walks + A3C", "a3c:random-walks", paper="77.1 / 0.446"),
         Row("expert (Dijkstra), behaviour cloning", "bc:full"),

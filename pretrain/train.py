@@ -167,6 +167,14 @@ def load_pretrain_dataset(path: str):
     return dataset
 
 
+def make_optimizer(params, lr: float, weight_decay: float):
+    """Pretraining's optimizer (benchmarks/bench_pretrain.py times the same one). Fused: one
+    pass over each parameter and no temporaries, measured ~5% more samples/s on 2 cores."""
+    import torch
+
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
+
+
 def batch_logits(model, dataset, windows: np.ndarray, targets: np.ndarray):
     """Action logits (B, 6) for sample windows (B, L): gather, represent, head at the last step."""
     from toolkit.models.inputs import gather
@@ -282,8 +290,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None 
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg, seed=cfg.seed)
     params = [p for n, p in model.named_parameters() if not n.startswith("policy_net.")]
-    # fused: one pass over each parameter, no temporaries (measured ~5% more samples/s here)
-    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    optimizer = make_optimizer(params, cfg.lr, cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train) / cfg.batch_size)
     total_steps = steps_per_epoch * cfg.epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps))

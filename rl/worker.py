@@ -347,10 +347,8 @@ def hand_off_gradients(local: LocalModels, optimizer: SharedAdam, max_grad_norm:
     Parameters that A3C gives no gradient (the bc_head, when ``bc_prior`` is off) hand over
     zeros, so Adam leaves them exactly as they are. Returns the gradient norm before clipping.
     """
-    grad = local.flat.grad
-    norm = torch.linalg.vector_norm(grad)  # the flat buffer: clip_grad_norm_'s rule in two ops
-    grad.mul_(torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0))
-    optimizer.step_with(grad)
+    norm = torch.nn.utils.clip_grad_norm_(local.train.parameters(), max_grad_norm, foreach=True)
+    optimizer.step_with(local.flat.grad)  # the parameters' grads are views of this buffer
     return float(norm)
 
 
