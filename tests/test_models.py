@@ -11,6 +11,7 @@ import torch
 from toolkit.constants import NUM_ACTIONS
 from toolkit.errors import CrgnavError
 from toolkit.models import ModelConfig, Observations, build_model
+from toolkit.models.layers import StackedLSTM, _Recurrence
 
 # small data dimensions keep the suite fast; the architecture is the paper's
 SMALL = dict(feature_channels=16, feature_hw=(2, 3), appearance_dim=8, hidden=32, d_model=32,
@@ -198,6 +199,34 @@ def test_policy_sequence_equals_stepping():
     assert torch.allclose(state[0], h, atol=1e-5) and torch.allclose(state[1], c, atol=1e-5)
     zero = model.initial_state(b)
     assert torch.allclose(model.policy(rep, prev, target, None)[0], model.policy(rep, prev, target, zero)[0])
+
+
+def test_lstm_sequence_gradients_equal_stepping():
+    """The sequence path's written-out BPTT (:class:`_Recurrence`) against autograd through the
+    stepped cells, for the inputs, every weight and the initial state; and gradcheck in fp64."""
+    torch.manual_seed(0)
+    lstm = StackedLSTM(7, 6, 2)
+    x = torch.randn(3, 5, 7, requires_grad=True)
+    state = tuple(torch.randn(2, 3, 6, requires_grad=True) for _ in range(2))
+
+    def loss_of(out, h, c):
+        return out.square().sum() + h.sum() + c.square().sum()
+
+    out, (h, c) = lstm(x, state)
+    seq = torch.autograd.grad(loss_of(out, h, c), [x, *state, *lstm.parameters()])
+    outs, s = [], state
+    for k in range(x.shape[1]):
+        o, s = lstm(x[:, k : k + 1], s)
+        outs.append(o)
+    step = torch.autograd.grad(loss_of(torch.cat(outs, 1), *s), [x, *state, *lstm.parameters()])
+    for a, b in zip(seq, step):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
+    args = [torch.randn(2, 4, 12, dtype=torch.float64, requires_grad=True),
+            torch.randn(12, 3, dtype=torch.float64, requires_grad=True),
+            torch.randn(2, 3, dtype=torch.float64, requires_grad=True),
+            torch.randn(2, 3, dtype=torch.float64, requires_grad=True)]
+    assert torch.autograd.gradcheck(_Recurrence.apply, args)
+    assert lstm(x[:, :0], state)[0].shape == (3, 0, 6)  # an empty sequence keeps the state
 
 
 def test_full_model_overfits_tiny_batch():

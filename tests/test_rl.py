@@ -228,7 +228,10 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
     shared = build_model(cfg, seed=0)
     reference = copy.deepcopy(shared)
     optimizer = SharedAdam(FlatParameters(shared, share=True), lr=1e-3).share_memory()
-    by_hand = torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True)
+    # torch's fused Adam over one flat copy of the parameters, the layout SharedAdam steps
+    # (fused Adam's vectorized body and tail can round one element differently per layout)
+    mirror = torch.nn.utils.parameters_to_vector(reference.parameters()).detach().requires_grad_()
+    by_hand = torch.optim.Adam([mirror], lr=1e-3, fused=True)
     local = LocalModels(cfg, "fp32", "fp32")
     actor = _actor(local.act, ds, seed=3, envs=2)
     bc_before = {k: v.clone() for k, v in shared.bc_head.state_dict().items()}
@@ -238,7 +241,7 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
         rollouts, _ = actor.rollout(5)
         stats = update(local, optimizer, ds, rollouts, fcfg)
         loss = rollout_loss(reference, ds, rollouts, fcfg)
-        by_hand.zero_grad(set_to_none=True)
+        reference.zero_grad(set_to_none=True)
         loss.total.backward()
         torch.nn.utils.clip_grad_norm_(reference.parameters(), 1.0)
         assert stats["loss"] == pytest.approx(loss.total.item(), rel=1e-6)
@@ -246,9 +249,11 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
         ref_grad = torch.cat([p.grad.flatten() for p in reference.parameters()])
         torch.testing.assert_close(local.flat.grad, ref_grad, rtol=1e-4, atol=1e-6 * float(ref_grad.abs().max()))
         # the hand-off: shared Adam on the handed-off gradient == torch Adam on it, bit for bit
-        for p, g in zip(reference.parameters(), local.flat.grad.split([p.numel() for p in reference.parameters()])):
-            p.grad.copy_(g.view_as(p))
+        mirror.grad = local.flat.grad.clone()
         by_hand.step()
+        assert torch.equal(optimizer.flat.detach(), mirror.detach())
+        with torch.no_grad():
+            torch.nn.utils.vector_to_parameters(mirror, reference.parameters())
         for (name, a), b in zip(shared.named_parameters(), reference.parameters()):
             assert torch.equal(a, b), name
     assert optimizer.num_updates() == 3

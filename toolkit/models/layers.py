@@ -104,12 +104,12 @@ def _block_attention(
     in bf16 at L = 4). Returns (M, h, Lq, dh) and optionally the weights (M, h, Lq, Lk)."""
     m, h, lq, dh = q.shape
     lk = k.shape[2]
-    heads = torch.arange(h, device=q.device)
-    allowed = (heads[:, None, None, None] == heads[None, None, :, None])  # (h, 1, h, 1)
-    allowed = allowed.expand(h, lq, h, lk)[None]  # (1, h, Lq, h, Lk)
-    if mask is not None:  # (M or 1, 1, Lq or 1, Lk) -> per head block
-        allowed = allowed & mask[:, :, :, None, :]
-    allowed = allowed.reshape(allowed.shape[0], h * lq, h * lk)
+    head_of = torch.arange(h, device=q.device)
+    allowed = head_of.repeat_interleave(lq)[:, None] == head_of.repeat_interleave(lk)[None, :]  # (h Lq, h Lk)
+    if mask is not None:  # (M or 1, 1, Lq or 1, Lk) -> the same entries tiled over the head blocks
+        per_key = mask[:, 0]
+        allowed = allowed & per_key.repeat(1, h if per_key.shape[1] > 1 else 1, h)  # 2-D tiling:
+        # 4x cheaper than broadcasting a 5-D (M, h, Lq, h, Lk) mask (measured)
     scores = (q.reshape(m, h * lq, dh) @ k.reshape(m, h * lk, dh).transpose(1, 2)).float()
     weights = (scores * (1.0 / math.sqrt(dh))).masked_fill(~allowed, float("-inf")).softmax(-1)
     out = (weights.to(v.dtype) @ v.reshape(m, h * lk, dh)).view(m, h, lq, dh)
@@ -133,11 +133,15 @@ class SDGCN(nn.Module):
 
     def forward(self, x: Tensor, adj: Tensor | None) -> Tensor:  # x (..., N, d)
         scale = 1.0 / math.sqrt(x.shape[-1])
-        sim = (x @ x.transpose(-1, -2) * scale).softmax(-1)  # (..., N, N)
+        if torch.is_autocast_enabled(x.device.type):
+            # one explicit cast instead of autocast's one per product, and an fp32 softmax of
+            # an fp32 input: autocast's softmax of a bf16 tensor is 3.6x slower (measured)
+            x = x.to(torch.bfloat16)  # the model's autocast dtype (NavModel._precision)
+        sim = (x @ x.transpose(-1, -2)).float().mul_(scale).softmax(-1)  # (..., N, N)
         if adj is None:
             mixed = torch.diagonal(sim, dim1=-2, dim2=-1).unsqueeze(-1) * x * scale
         else:
-            mixed = (adj * sim * scale) @ x
+            mixed = ((adj * scale) * sim) @ x
         return F.relu(self.theta(mixed))
 
 
@@ -153,13 +157,75 @@ def sine_position_2d(h: int, w: int, d_model: int) -> Tensor:
     return pos.reshape(h * w, d_model)
 
 
-class StackedLSTM(nn.Module):
-    """A stack of LSTM cells stepped over time (state (h, c), each (layers, B, H)).
+class _Recurrence(torch.autograd.Function):
+    """One LSTM layer's recurrence over T steps from its precomputed input projections
+    ``xin`` (B, T, 4H), with back-propagation through time written out: the recurrent
+    weight's gradient is one (4H x B T) @ (B T x H) product after the loop, where autograd
+    would make (and accumulate) a 4H x H temporary at every step. Measured on the A3C update's
+    policy pass (8 x 20 steps, 1 thread) that cut its time and most of its heap growth. Runs in
+    at least fp32, autocast off (the gates' state is fp32 in the stepped path too)."""
 
-    The first layer's input projection runs once over all T steps; only the recurrent
-    products are stepped. Numerically the standard LSTM (gate order i, f, g, o).
-    Measured on the 2-core CPU this is as fast as ``nn.LSTMCell`` per step and much faster
-    than ``nn.LSTM`` called one token at a time (see benchmarks/bench_models.py).
+    @staticmethod
+    def forward(ctx, xin: Tensor, w_hh: Tensor, h0: Tensor, c0: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        b, t, four_h = xin.shape
+        hid = four_h // 4
+        dtype = torch.promote_types(xin.dtype, torch.float32)
+        with torch.autocast(xin.device.type, enabled=False):
+            w = w_hh.to(dtype)
+            gates = xin.new_empty((b, t, 4, hid), dtype=dtype)  # activated i, f, g, o
+            hs = xin.new_empty((b, t, hid), dtype=dtype)
+            cs = xin.new_empty((b, t, hid), dtype=dtype)
+            h, c = h0.to(dtype), c0.to(dtype)
+            for k in range(t):
+                pre = torch.addmm(xin[:, k].to(dtype), h, w.t()).view(b, 4, hid)
+                act = gates[:, k]
+                torch.sigmoid(pre, out=act)
+                torch.tanh(pre[:, 2], out=act[:, 2])
+                c = torch.addcmul(act[:, 0] * act[:, 2], act[:, 1], c)
+                cs[:, k] = c
+                h = act[:, 3] * torch.tanh(c)
+                hs[:, k] = h
+        ctx.save_for_backward(w_hh, h0, c0, gates, hs, cs)
+        return hs, h, c
+
+    @staticmethod
+    def backward(ctx, d_hs: Tensor | None, d_h: Tensor | None, d_c: Tensor | None):
+        w_hh, h0, c0, gates, hs, cs = ctx.saved_tensors
+        b, t, _, hid = gates.shape
+        dtype = gates.dtype
+        w = w_hh.to(dtype)
+        dh = hs.new_zeros(b, hid) if d_h is None else d_h.to(dtype)
+        dc = hs.new_zeros(b, hid) if d_c is None else d_c.to(dtype)
+        d_pre = torch.empty_like(gates)  # (B, T, 4, H): dLoss / d(pre-activation)
+        for k in range(t - 1, -1, -1):
+            if d_hs is not None:
+                dh = dh + d_hs[:, k]
+            i, f, g, o = gates[:, k].unbind(1)
+            tanh_c = torch.tanh(cs[:, k])
+            c_prev = cs[:, k - 1] if k > 0 else c0.to(dtype)
+            dc = dc + dh * o * (1 - tanh_c * tanh_c)
+            dk = d_pre[:, k]
+            torch.mul(dc * g, i * (1 - i), out=dk[:, 0])
+            torch.mul(dc * c_prev, f * (1 - f), out=dk[:, 1])
+            torch.mul(dc * i, 1 - g * g, out=dk[:, 2])
+            torch.mul(dh * tanh_c, o * (1 - o), out=dk[:, 3])
+            dc = dc * f
+            dh = dk.view(b, 4 * hid) @ w
+        d_pre = d_pre.view(b, t, 4 * hid)
+        h_prev = torch.cat([h0.to(dtype)[:, None], hs[:, :-1]], 1)  # (B, T, H)
+        d_w = (d_pre.reshape(-1, 4 * hid).t() @ h_prev.reshape(-1, hid)).to(w_hh.dtype)
+        return d_pre, d_w, dh.to(h0.dtype), dc.to(c0.dtype)
+
+
+class StackedLSTM(nn.Module):
+    """A stack of LSTM cells (state (h, c), each (layers, B, H)); numerically the standard
+    LSTM (gate order i, f, g, o).
+
+    One step (T = 1: acting, pretraining, the benchmarks' batches) is stepped cell by cell;
+    measured on the 2-core CPU that is as fast as ``nn.LSTMCell`` and much faster than
+    ``nn.LSTM`` called one token at a time (see benchmarks/bench_models.py). A sequence (the
+    A3C update's policy pass) runs layer by layer: each layer's input projection is one
+    product over all T steps, and its recurrence is :class:`_Recurrence`.
     """
 
     def __init__(self, input_size: int, hidden: int, layers: int) -> None:
@@ -177,26 +243,35 @@ class StackedLSTM(nn.Module):
     def forward(
         self, x: Tensor, state: tuple[Tensor, Tensor] | None
     ) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        """``state`` None is the zero state; its first step then skips the recurrent products
+        """``state`` None is the zero state; a single step then skips the recurrent products
         (h = c = 0: exactly the same numbers, less work)."""
-        layers = len(self.hh)
+        if x.shape[1] != 1:
+            return self._sequence(x, state)
+        hs, cs = [], []
+        inp = x[:, 0]
+        for layer in range(len(self.hh)):
+            pre = self.ih[layer](inp)
+            if state is not None:
+                pre = pre + self.hh[layer](state[0][layer])
+            i, f, g, o = pre.float().chunk(4, -1)
+            c = torch.sigmoid(i) * torch.tanh(g)
+            if state is not None:
+                c = torch.sigmoid(f) * state[1][layer] + c
+            inp = torch.sigmoid(o) * torch.tanh(c)
+            hs.append(inp)
+            cs.append(c)
+        return inp[:, None], (torch.stack(hs), torch.stack(cs))
+
+    def _sequence(self, x: Tensor, state: tuple[Tensor, Tensor] | None) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        b, layers = x.shape[0], len(self.hh)
         if state is None:
-            hs, cs = [None] * layers, [None] * layers
-        else:
-            hs, cs = list(state[0].unbind(0)), list(state[1].unbind(0))
-        xin = self.ih[0](x)  # (B, T, 4H)
-        outs = []
-        for t in range(x.shape[1]):
-            inp = None
-            for layer in range(layers):
-                pre = xin[:, t] if layer == 0 else self.ih[layer](inp)
-                if hs[layer] is not None:
-                    pre = pre + self.hh[layer](hs[layer])
-                i, f, g, o = pre.float().chunk(4, -1)
-                c = torch.sigmoid(i) * torch.tanh(g)
-                if cs[layer] is not None:
-                    c = torch.sigmoid(f) * cs[layer] + c
-                inp = torch.sigmoid(o) * torch.tanh(c)
-                hs[layer], cs[layer] = inp, c
-            outs.append(inp)
-        return torch.stack(outs, 1), (torch.stack(hs), torch.stack(cs))
+            zeros = x.new_zeros((layers, b, self.hidden), dtype=torch.float32)
+            state = (zeros, zeros)
+        hs, cs = [], []
+        out = x
+        for layer in range(layers):
+            xin = self.ih[layer](out)  # (B, T, 4H): one product over all steps
+            out, h, c = _Recurrence.apply(xin, self.hh[layer].weight, state[0][layer], state[1][layer])
+            hs.append(h)
+            cs.append(c)
+        return out, (torch.stack(hs), torch.stack(cs))

@@ -157,7 +157,9 @@ class TemporalLayer(nn.Module):
         mask = key_mask[:, :, None, :].expand(b, t, n, length).reshape(b * t * n, length)
         a, w = self.attn(seq, seq, mask, need)
         seq = self.norm1(seq + a)
-        h = seq.view(b, t, n, length, d).transpose(2, 3)  # (B, T, L, N, d)
+        # back to frame-major as a contiguous copy: the SDGCN, residual and norm over a strided
+        # view each cost more than the one copy (measured)
+        h = seq.view(b, t, n, length, d).transpose(2, 3).contiguous()  # (B, T, L, N, d)
         h = self.norm2(h + self.gcn(h, adj))
         return h, w
 
