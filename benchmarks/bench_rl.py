@@ -9,7 +9,8 @@ The workers are the real ones (:func:`rl.worker.worker_main`: batched acting ove
 batched recompute, backward, hand-off, shared Adam) with the full CRG-TSR model, started the
 way ``toolkit finetune`` starts them (:func:`rl.worker.worker_context`); a step is one
 environment step, learning included. Timing starts once every worker has reported its first
-update (start-up excluded). Memory is read from /proc/PID/smaps_rollup every 0.5 s while the
+update (start-up excluded). Each setting runs twice: timed without memory sampling, then
+again while /proc/PID/smaps_rollup is read every ``--sample-every`` s (50 ms) as the
 workers run, and the largest value of each process is reported: Pss (shared pages split
 between the processes that map them) and USS (private pages). "all processes" sums the
 main process, the fork server (when used) and the workers in two ways: the sum of each
@@ -26,6 +27,7 @@ import os
 import queue as queue_module
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -50,7 +52,10 @@ def _forkserver_pid() -> int | None:
 
 
 def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precision: str,
-            act_precision: str, chunk: int) -> dict:
+            act_precision: str, chunk: int, sample_every: float | None) -> dict:
+    """One run of ``workers`` workers; memory sampled every ``sample_every`` s (None: not at
+    all, so that the sampling, whose page-table walks take CPU from the workers, cannot slow
+    the timed run)."""
     from rl.shared_adam import FlatParameters, SharedAdam
     from rl.train import FinetuneConfig
     from rl.worker import Progress, worker_context, worker_main
@@ -74,7 +79,8 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
     counted = 0
     memory: dict[str, dict] = {}
     peak_total = 0.0  # the largest total PSS of one sample (all processes read together)
-    next_sample = 0.0
+    sampling = threading.Event()  # set from the start of timing to the end of the run
+    done = threading.Event()
 
     def sample() -> None:
         nonlocal peak_total
@@ -90,11 +96,18 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
                 memory[name] = m if old is None else {k: max(old[k], m[k]) for k in m}
         peak_total = max(peak_total, total)
 
+    def sampler() -> None:
+        # its own thread, on a clock: sampling when a worker reports (after its update, once
+        # its memory is trimmed) would miss the updates' peaks
+        sampling.wait()
+        while not done.wait(sample_every):
+            sample()
+
+    thread = threading.Thread(target=sampler, daemon=True)
+    if sample_every is not None:
+        thread.start()
     try:
         while True:
-            if t0 is not None and time.perf_counter() >= next_sample:
-                sample()
-                next_sample = time.perf_counter() + 0.5
             try:
                 msg = q.get(timeout=120)
             except queue_module.Empty:
@@ -107,13 +120,17 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
                 started.add(msg[1])
                 if len(started) == workers:
                     t0 = time.perf_counter()
+                    sampling.set()
                 continue
             counted += msg[2]["steps"]
             if counted >= steps:
                 break
         elapsed = time.perf_counter() - t0
-        sample()
     finally:
+        done.set()
+        sampling.set()
+        if thread.is_alive():
+            thread.join()
         stop.set()
         deadline = time.monotonic() + 30
         while any(p.is_alive() for p in procs) and time.monotonic() < deadline:
@@ -123,6 +140,9 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
             if p.is_alive():
                 p.terminate()
             p.join()
+    if sample_every is None:
+        return {"workers": workers, "steps": counted, "seconds": elapsed, "steps_per_s": counted / elapsed,
+                "start_method": ctx.get_start_method()}
     worker_mem = [memory[f"worker{r}"] for r in range(workers)]
     return {"workers": workers, "steps": counted, "seconds": elapsed, "steps_per_s": counted / elapsed,
             "worker_mem": worker_mem, "main_mem": memory["main"], "server_mem": memory.get("forkserver"),
@@ -139,6 +159,8 @@ def main() -> None:
     parser.add_argument("--precision", default=None, help="recompute precision (default: toolkit finetune's)")
     parser.add_argument("--act-precision", default=None, help="acting precision (default: toolkit finetune's)")
     parser.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    parser.add_argument("--sample-every", type=float, default=0.05,
+                        help="seconds between memory samples in the memory runs (an update takes ~0.6 s)")
     parser.add_argument("--extractor-chunk", type=int, default=None,
                         help="windows per chunk of the extractor backward (default: toolkit finetune's)")
     args = parser.parse_args()
@@ -166,8 +188,13 @@ def main() -> None:
     print(f"dataset {path}: features {dataset.feature_shape}, appearance {dataset.appearance_dim}, "
           f"{dataset.num_states} states; {cores} cores; {envs} envs per worker, num_steps {args.num_steps}, "
           f"recompute precision {precision}, acting precision {act_precision}, extractor chunk {chunk}")
-    results = [measure(dataset, int(n), args.steps, args.num_steps, envs, precision, act_precision, chunk)
-               for n in args.workers.split(",")]
+    results = []
+    for n in args.workers.split(","):  # a timed run, then a memory run of the same setting
+        timed = measure(dataset, int(n), args.steps, args.num_steps, envs, precision, act_precision, chunk, None)
+        r = measure(dataset, int(n), args.steps, args.num_steps, envs, precision, act_precision, chunk,
+                    args.sample_every)
+        results.append(r | {k: timed[k] for k in ("steps", "seconds", "steps_per_s")})
+    print(f"speed: runs without memory sampling; memory: second runs, sampled every {args.sample_every} s")
     for r in results:
         mem = ", ".join(f"pss {m['pss']:.0f} / uss {m['uss']:.0f} / rss {m['rss']:.0f}" for m in r["worker_mem"])
         server = "" if r["server_mem"] is None else f"; fork server pss {r['server_mem']['pss']:.0f}"
