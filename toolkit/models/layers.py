@@ -1,5 +1,5 @@
 """Small building blocks: multi-head attention with readable maps, SDGCN, 2-D sine embedding,
-and a stacked LSTM whose first-layer input projection is batched over time."""
+and a stacked LSTM that steps one token cell by cell and runs a sequence layer by layer."""
 
 from __future__ import annotations
 
