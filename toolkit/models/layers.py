@@ -176,6 +176,8 @@ class _Recurrence(torch.autograd.Function):
             hs = xin.new_empty((b, t, hid), dtype=dtype)
             cs = xin.new_empty((b, t, hid), dtype=dtype)
             h, c = h0.to(dtype), c0.to(dtype)
+            if t == 0:  # an empty sequence: the state itself, as new tensors (not the inputs)
+                h, c = h.clone(), c.clone()
             for k in range(t):
                 pre = torch.addmm(xin[:, k].to(dtype), h, w.t()).view(b, 4, hid)
                 act = gates[:, k]
