@@ -79,7 +79,6 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
     counted = 0
     memory: dict[str, dict] = {}
     peak_total = 0.0  # the largest total PSS of one sample (all processes read together)
-    sampling = threading.Event()  # set from the start of timing to the end of the run
     done = threading.Event()
 
     def sample() -> None:
@@ -99,13 +98,10 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
     def sampler() -> None:
         # its own thread, on a clock: sampling when a worker reports (after its update, once
         # its memory is trimmed) would miss the updates' peaks
-        sampling.wait()
         while not done.wait(sample_every):
             sample()
 
-    thread = threading.Thread(target=sampler, daemon=True)
-    if sample_every is not None:
-        thread.start()
+    thread = threading.Thread(target=sampler, daemon=True)  # started with the timing
     try:
         while True:
             try:
@@ -120,7 +116,8 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
                 started.add(msg[1])
                 if len(started) == workers:
                     t0 = time.perf_counter()
-                    sampling.set()
+                    if sample_every is not None:
+                        thread.start()
                 continue
             counted += msg[2]["steps"]
             if counted >= steps:
@@ -128,7 +125,6 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
         elapsed = time.perf_counter() - t0
     finally:
         done.set()
-        sampling.set()
         if thread.is_alive():
             thread.join()
         stop.set()

@@ -37,7 +37,7 @@ from pathlib import Path
 
 from toolkit.cli import main as toolkit_main
 from toolkit.errors import CrgnavError
-from toolkit.io import atomic_path, write_json
+from toolkit.io import append_jsonl, atomic_path, write_json
 from toolkit.metrics import aggregate_runs
 
 # Budgets. "cpu": what docs/results.md was measured with on 2 cores (about 41 minutes per seed);
@@ -146,9 +146,8 @@ class Campaign:
         minutes = (time.perf_counter() - t0) / 60
         # one line per stage as it ends, so the wall time survives an interrupted campaign
         self.out.mkdir(parents=True, exist_ok=True)
-        with (self.out / "campaign.jsonl").open("a") as f:
-            f.write(json.dumps({"stage": name, "minutes": round(minutes, 2), "exit": code,
-                                "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}) + "\n")
+        append_jsonl(self.out / "campaign.jsonl", {"stage": name, "minutes": round(minutes, 2), "exit": code,
+                                                   "finished": time.strftime("%Y-%m-%dT%H:%M:%S")})
         if code != 0:
             raise CrgnavError(f"{name} failed (exit status {code}); fix it and rerun to continue")
 
@@ -284,8 +283,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.tables_only:
             return 0
         wall = (time.perf_counter() - started) / 60
-        with (args.out / "campaign.jsonl").open("a") as f:  # the whole run, after its stages' lines
-            f.write(json.dumps({"argv": sys.argv[1:], "minutes": round(wall, 2)}) + "\n")
+        # the whole run, after its stages' lines
+        append_jsonl(args.out / "campaign.jsonl", {"argv": sys.argv[1:], "minutes": round(wall, 2)})
         print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
         return 0
     except CrgnavError as e:
