@@ -18,8 +18,8 @@ Per update (ALGO LOGIC):
    V_T of the rollouts cut by ``num_steps`` (and of those truncated mid-way);
 3. recompute every rollout of the update in one batched forward pass: the windows of all
    rollouts are packed as one batch of (W, L) frames (no padding for ``represent``), then
-   ``policy`` runs over the rollouts padded to the longest (S, T) from their stored
-   (detached) LSTM states, with a mask;
+   ``policy`` runs over each env's rollouts laid end to end in one row (the LSTM state zeroed
+   where an episode starts, the rows' first rollouts from their stored, detached states);
 4. :func:`rl.a3c.batched_a3c_loss`: the sum of the rollouts' A3C losses (masked), one
    ``backward`` on the local model, clip the gradient norm;
 5. hand-off: ``SharedAdam.step_with(local flat gradient)``: the gradient is bound to the shared
@@ -85,6 +85,7 @@ class Rollout:
     values: Tensor  # (T,) acting values (for checks)
     terminated: bool
     truncated: bool
+    env: int = 0  # which of the worker's envs played it (its rollouts of one batch share a row)
     reps: Tensor | None = None  # (T, D) acting representations F (the update's policy pass input)
 
     @property
@@ -241,12 +242,12 @@ class VecActor:
             rollouts.append(Rollout(windows[b:stop_at, e], int(targets[b, e]), prevs[b:stop_at, e],
                                     actions[b:stop_at, e], rewards[b:stop_at, e], boot, state,
                                     logits_buf[b:stop_at, e], values_buf[b:stop_at, e], terminated, truncated,
-                                    reps_buf[b:stop_at, e]))
+                                    e, reps_buf[b:stop_at, e]))
         for (e, b, stop_at, state), boot in zip(still_open, bootstrap, strict=False):
             rollouts.append(Rollout(windows[b:stop_at, e], int(targets[b, e]), prevs[b:stop_at, e],
                                     actions[b:stop_at, e], rewards[b:stop_at, e], boot, state,
                                     logits_buf[b:stop_at, e], values_buf[b:stop_at, e], False, False,
-                                    reps_buf[b:stop_at, e]))
+                                    e, reps_buf[b:stop_at, e]))
         return rollouts, episodes
 
 
@@ -257,24 +258,60 @@ def _packed_windows(rollouts: list[Rollout]) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([r.windows for r in rollouts]), targets
 
 
+def policy_rows(rollouts: list[Rollout]) -> list[list[int]]:
+    """Rollouts laid end to end in rows for one LSTM pass: each env's rollouts, in order, share
+    a row (their lengths add up to at most the batch's ``num_steps``), the state zeroed where
+    an episode starts inside it; a rollout that carries a stored state opens a row of its own.
+    So the pass runs over about E rows of ``num_steps`` instead of S rollouts padded to the
+    longest, which with short episodes was several times the real steps."""
+    rows: list[list[int]] = []
+    open_row: dict[int, int] = {}
+    for i, r in enumerate(rollouts):
+        if r.state is not None or r.env not in open_row:
+            open_row[r.env] = len(rows)
+            rows.append([])
+        rows[open_row[r.env]].append(i)
+    return rows
+
+
 def policy_pass(model: NavModel, rollouts: list[Rollout], rep: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Logits (S, T, 6), values (S, T) and mask (S, T) of S rollouts from their packed
-    representations ``rep`` (W, D): scattered into (S, T, D), T the longest rollout, the
-    policy runs from each rollout's stored start state (zeros for one that starts an episode).
+    """Logits (S, T, 6), values (S, T) and mask (S, T) of S rollouts (T the longest) from their
+    packed representations ``rep`` (W, D). The policy runs once over the rollouts laid out in
+    :func:`policy_rows` (the rows' first rollouts from their stored states, zeros for one
+    that starts an episode); the outputs are then scattered into the rollouts' (S, T) layout
+    that :func:`rl.a3c.batched_a3c_loss` reads.
     """
-    lengths = torch.tensor([r.num_steps for r in rollouts])
-    s, t = len(rollouts), int(lengths.max())
-    mask = torch.arange(t)[None, :] < lengths[:, None]  # (S, T)
-    padded = rep.new_zeros(s * t, rep.shape[-1]).index_copy(0, mask.flatten().nonzero()[:, 0], rep)
-    prev = torch.full((s, t), NO_ACTION, dtype=torch.int64)
-    prev[mask] = torch.from_numpy(np.concatenate([r.prev_actions for r in rollouts]))
+    lengths = [r.num_steps for r in rollouts]
+    s, t = len(rollouts), max(lengths)
+    rows = policy_rows(rollouts)
+    width = max(sum(lengths[i] for i in row) for row in rows)
+    packed_at = np.cumsum([0, *lengths])  # rollout i's steps are rep[packed_at[i] : packed_at[i + 1]]
+    row_pos = np.empty(len(rep), dtype=np.int64)  # each packed step's position in the rows (R * width)
+    reset = torch.zeros(len(rows), width, dtype=torch.bool)
+    for k, row in enumerate(rows):
+        step = 0  # where rollout i begins in row k
+        for i in row:
+            row_pos[packed_at[i] : packed_at[i + 1]] = np.arange(step, step + lengths[i]) + k * width
+            reset[k, step] = step > 0
+            step += lengths[i]
+    pos = torch.from_numpy(row_pos)
+    x = rep.new_zeros(len(rows) * width, rep.shape[-1]).index_copy(0, pos, rep)
+    prev = torch.full((len(rows) * width,), NO_ACTION, dtype=torch.int64)
+    prev[pos] = torch.from_numpy(np.concatenate([r.prev_actions for r in rollouts]))
+    targets = torch.zeros(len(rows) * width, dtype=torch.int64)
+    targets[pos] = torch.from_numpy(np.repeat([r.target for r in rollouts], lengths))
     layers, hidden = model.config.lstm_layers, model.config.hidden
     zeros = torch.zeros(layers, hidden)
-    h = torch.stack([zeros if r.state is None else r.state[0] for r in rollouts], 1)  # (layers, S, H)
-    c = torch.stack([zeros if r.state is None else r.state[1] for r in rollouts], 1)
-    targets = torch.tensor([r.target for r in rollouts], dtype=torch.int64)
-    logits, values, _ = model.policy(padded.view(s, t, -1), prev, targets, (h, c))
-    return logits, values, mask
+    first = [rollouts[row[0]].state for row in rows]
+    h = torch.stack([zeros if st is None else st[0] for st in first], 1)  # (layers, R, H)
+    c = torch.stack([zeros if st is None else st[1] for st in first], 1)
+    logits, values, _ = model.policy(x.view(len(rows), width, -1), prev.view(len(rows), width),
+                                     targets.view(len(rows), width), (h, c), reset)
+    mask = torch.arange(t)[None, :] < torch.tensor(lengths)[:, None]  # (S, T)
+    at_mask = mask.flatten().nonzero()[:, 0]  # the rollouts' real steps in (S, T), in packed order
+    out_logits = logits.new_zeros(s * t, logits.shape[-1]).index_copy(0, at_mask, logits.flatten(0, 1)[pos])
+    out_values = values.new_zeros(s * t).index_copy(0, at_mask, values.flatten()[pos])
+    return out_logits.view(s, t, -1), out_values.view(s, t), mask
 
 
 def recompute(model: NavModel, dataset, rollouts: list[Rollout]) -> tuple[Tensor, Tensor, Tensor]:

@@ -226,7 +226,24 @@ def test_lstm_sequence_gradients_equal_stepping():
             torch.randn(2, 3, dtype=torch.float64, requires_grad=True),
             torch.randn(2, 3, dtype=torch.float64, requires_grad=True)]
     assert torch.autograd.gradcheck(_Recurrence.apply, args)
+    keep = torch.tensor([[1.0, 0.0, 1.0, 1.0], [1.0, 1.0, 1.0, 0.0]], dtype=torch.float64)
+    assert torch.autograd.gradcheck(_Recurrence.apply, [*args, keep])
     assert lstm(x[:, :0], state)[0].shape == (3, 0, 6)  # an empty sequence keeps the state
+
+    # resets: the state zeroed before the marked steps == stepping with the state zeroed there
+    reset = torch.zeros(3, 5, dtype=torch.bool)
+    reset[0, 2] = reset[1, 0] = reset[2, 1] = reset[2, 4] = True
+    out, (h, c) = lstm(x, state, reset)
+    seq = torch.autograd.grad(loss_of(out, h, c), [x, *state, *lstm.parameters()])
+    outs, s = [], state
+    for k in range(x.shape[1]):
+        keep_k = (~reset[:, k]).float()[None, :, None]
+        o, s = lstm(x[:, k : k + 1], (s[0] * keep_k, s[1] * keep_k))
+        outs.append(o)
+    step = torch.autograd.grad(loss_of(torch.cat(outs, 1), *s), [x, *state, *lstm.parameters()])
+    for a, b in zip(seq, step):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
+    assert (seq[1][:, 1] == 0).all() and (seq[2][:, 1] == 0).all()  # row 1 reset at once: its state unused
 
 
 def test_full_model_overfits_tiny_batch():

@@ -24,6 +24,7 @@ from rl.train import FinetuneConfig, model_from_pretrain
 from rl.worker import (
     LocalModels,
     VecActor,
+    policy_rows,
     recompute,
     rollout_loss,
     single_rollout_loss,
@@ -173,6 +174,7 @@ def test_batched_multi_env_loss_equals_sum_of_single_env_losses(ds):
     assert any(r.truncated for r in rollouts) and any(r.terminated for r in rollouts)
     assert sum(r.terminated or r.truncated for r in rollouts) == len(episodes)
     assert sum(r.num_steps for r in rollouts) == 8 * len(envs)
+    assert len(policy_rows(rollouts)) == len(envs)  # the policy pass: one unpadded row per env
 
     batched = rollout_loss(model, ds, rollouts, fcfg)
     model.zero_grad(set_to_none=True)

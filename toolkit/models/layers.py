@@ -163,13 +163,18 @@ class _Recurrence(torch.autograd.Function):
     weight's gradient is one (4H x B T) @ (B T x H) product after the loop, where autograd
     would make (and accumulate) a 4H x H temporary at every step. Measured on the A3C update's
     policy pass (8 x 20 steps, 1 thread) that cut its time and most of its heap growth. Runs in
-    at least fp32, autocast off (the gates' state is fp32 in the stepped path too)."""
+    at least fp32, autocast off (the gates' state is fp32 in the stepped path too).
+
+    ``keep`` (B, T) or None: 0 where the state is zeroed before step k (an episode starting
+    inside a row, so several rollouts share one unpadded row), 1 elsewhere."""
 
     @staticmethod
-    def forward(ctx, xin: Tensor, w_hh: Tensor, h0: Tensor, c0: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(ctx, xin: Tensor, w_hh: Tensor, h0: Tensor, c0: Tensor,
+                keep: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         b, t, four_h = xin.shape
         hid = four_h // 4
         dtype = torch.promote_types(xin.dtype, torch.float32)
+        resets = _reset_steps(keep)
         with torch.autocast(xin.device.type, enabled=False):
             w = w_hh.to(dtype)
             gates = xin.new_empty((b, t, 4, hid), dtype=dtype)  # activated i, f, g, o
@@ -179,6 +184,9 @@ class _Recurrence(torch.autograd.Function):
             if t == 0:  # an empty sequence: the state itself, as new tensors (not the inputs)
                 h, c = h.clone(), c.clone()
             for k in range(t):
+                if k in resets:
+                    kk = keep[:, k, None].to(dtype)
+                    h, c = h * kk, c * kk
                 pre = torch.addmm(xin[:, k].to(dtype), h, w.t()).view(b, 4, hid)
                 act = gates[:, k]
                 torch.sigmoid(pre, out=act)
@@ -187,24 +195,30 @@ class _Recurrence(torch.autograd.Function):
                 cs[:, k] = c
                 h = act[:, 3] * torch.tanh(c)
                 hs[:, k] = h
-        ctx.save_for_backward(w_hh, h0, c0, gates, hs, cs)
+        ctx.save_for_backward(w_hh, h0, c0, gates, hs, cs, keep)
         return hs, h, c
 
     @staticmethod
     def backward(ctx, d_hs: Tensor | None, d_h: Tensor | None, d_c: Tensor | None):
-        w_hh, h0, c0, gates, hs, cs = ctx.saved_tensors
+        w_hh, h0, c0, gates, hs, cs, keep = ctx.saved_tensors
         b, t, _, hid = gates.shape
         dtype = gates.dtype
+        resets = _reset_steps(keep)
         w = w_hh.to(dtype)
         dh = hs.new_zeros(b, hid) if d_h is None else d_h.to(dtype)
         dc = hs.new_zeros(b, hid) if d_c is None else d_c.to(dtype)
         d_pre = torch.empty_like(gates)  # (B, T, 4, H): dLoss / d(pre-activation)
+        h_prev = torch.cat([h0.to(dtype)[:, None], hs[:, :-1]], 1)  # (B, T, H), the state each step read
+        if resets:
+            h_prev = h_prev * keep[..., None].to(dtype)
         for k in range(t - 1, -1, -1):
             if d_hs is not None:
                 dh = dh + d_hs[:, k]
             i, f, g, o = gates[:, k].unbind(1)
             tanh_c = torch.tanh(cs[:, k])
             c_prev = cs[:, k - 1] if k > 0 else c0.to(dtype)
+            if k in resets:
+                c_prev = c_prev * keep[:, k, None].to(dtype)
             dc = dc + dh * o * (1 - tanh_c * tanh_c)
             dk = d_pre[:, k]
             torch.mul(dc * g, i * (1 - i), out=dk[:, 0])
@@ -213,10 +227,19 @@ class _Recurrence(torch.autograd.Function):
             torch.mul(dh * tanh_c, o * (1 - o), out=dk[:, 3])
             dc = dc * f
             dh = dk.view(b, 4 * hid) @ w
+            if k in resets:  # the zeroed state passes no gradient back
+                kk = keep[:, k, None].to(dtype)
+                dh, dc = dh * kk, dc * kk
         d_pre = d_pre.view(b, t, 4 * hid)
-        h_prev = torch.cat([h0.to(dtype)[:, None], hs[:, :-1]], 1)  # (B, T, H)
         d_w = (d_pre.reshape(-1, 4 * hid).t() @ h_prev.reshape(-1, hid)).to(w_hh.dtype)
-        return d_pre, d_w, dh.to(h0.dtype), dc.to(c0.dtype)
+        return d_pre, d_w, dh.to(h0.dtype), dc.to(c0.dtype), None
+
+
+def _reset_steps(keep: Tensor | None) -> set[int]:
+    """The steps k at which some row's state is zeroed (``keep[:, k] == 0``)."""
+    if keep is None:
+        return set()
+    return set((keep == 0).any(0).nonzero()[:, 0].tolist())
 
 
 class StackedLSTM(nn.Module):
@@ -243,12 +266,16 @@ class StackedLSTM(nn.Module):
             lin.bias.data[hidden : 2 * hidden] = 1.0  # forget-gate bias
 
     def forward(
-        self, x: Tensor, state: tuple[Tensor, Tensor] | None
+        self, x: Tensor, state: tuple[Tensor, Tensor] | None, reset: Tensor | None = None
     ) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         """``state`` None is the zero state; a single step then skips the recurrent products
-        (h = c = 0: exactly the same numbers, less work)."""
+        (h = c = 0: exactly the same numbers, less work). ``reset`` (B, T) bool or None: True
+        where the state is zeroed before that step (an episode starting inside the row)."""
         if x.shape[1] != 1:
-            return self._sequence(x, state)
+            return self._sequence(x, state, reset)
+        if reset is not None and state is not None:
+            keep = (~reset[:, 0]).to(state[0].dtype)[None, :, None]
+            state = (state[0] * keep, state[1] * keep)
         hs, cs = [], []
         inp = x[:, 0]
         for layer in range(len(self.hh)):
@@ -264,16 +291,18 @@ class StackedLSTM(nn.Module):
             cs.append(c)
         return inp[:, None], (torch.stack(hs), torch.stack(cs))
 
-    def _sequence(self, x: Tensor, state: tuple[Tensor, Tensor] | None) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+    def _sequence(self, x: Tensor, state: tuple[Tensor, Tensor] | None,
+                  reset: Tensor | None) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         b, layers = x.shape[0], len(self.hh)
         if state is None:
             zeros = x.new_zeros((layers, b, self.hidden), dtype=torch.float32)
             state = (zeros, zeros)
+        keep = None if reset is None or not bool(reset.any()) else (~reset).to(torch.float32)
         hs, cs = [], []
         out = x
         for layer in range(layers):
             xin = self.ih[layer](out)  # (B, T, 4H): one product over all steps
-            out, h, c = _Recurrence.apply(xin, self.hh[layer].weight, state[0][layer], state[1][layer])
+            out, h, c = _Recurrence.apply(xin, self.hh[layer].weight, state[0][layer], state[1][layer], keep)
             hs.append(h)
             cs.append(c)
         return out, (torch.stack(hs), torch.stack(cs))

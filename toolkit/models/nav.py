@@ -333,8 +333,14 @@ class BCHead(nn.Module):
         )
 
     def forward(self, rep: Tensor, target: Tensor) -> Tensor:
-        tgt = self.target_embedding(target)[:, None].expand(-1, rep.shape[1], -1)  # (B, T, E)
-        return self.mlp(torch.cat([rep, tgt], -1))
+        return self.mlp(torch.cat([rep, _per_step(self.target_embedding, target, rep.shape[1])], -1))
+
+
+def _per_step(embedding: nn.Embedding, target: Tensor, steps: int) -> Tensor:
+    """The target embedding (B, T, E) of one target per row (B,) or one per step (B, T)."""
+    if target.dim() == 2:
+        return embedding(target)
+    return embedding(target)[:, None].expand(-1, steps, -1)
 
 
 class PolicyNet(nn.Module):
@@ -350,10 +356,11 @@ class PolicyNet(nn.Module):
         nn.init.normal_(self.actor.weight, std=0.01)  # near-uniform (or near-prior) start, as pytorch-a3c
         nn.init.zeros_(self.actor.bias)
 
-    def forward(self, rep: Tensor, prev_action: Tensor, target: Tensor, state: tuple[Tensor, Tensor] | None):
-        tgt = self.target_embedding(target)[:, None].expand(-1, rep.shape[1], -1)
+    def forward(self, rep: Tensor, prev_action: Tensor, target: Tensor, state: tuple[Tensor, Tensor] | None,
+                reset: Tensor | None = None):
+        tgt = _per_step(self.target_embedding, target, rep.shape[1])
         x = torch.cat([rep, self.action_embedding(prev_action), tgt], -1)  # (B, T, In)
-        out, state = self.lstm(x, state)  # (B, T, H)
+        out, state = self.lstm(x, state, reset)  # (B, T, H)
         return self.actor(out), self.critic(out).squeeze(-1), state
 
 
@@ -413,14 +420,17 @@ class NavModel(nn.Module):
         return p.new_zeros(shape), p.new_zeros(shape)
 
     def policy(
-        self, rep: Tensor, prev_action: Tensor, target: Tensor, state: tuple[Tensor, Tensor] | None = None
+        self, rep: Tensor, prev_action: Tensor, target: Tensor, state: tuple[Tensor, Tensor] | None = None,
+        reset: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
-        """Logits (B, T, 6), value (B, T), new (h, c). ``prev_action`` (B, T): 6 = none."""
+        """Logits (B, T, 6), value (B, T), new (h, c). ``prev_action`` (B, T): 6 = none;
+        ``target`` (B,) or, for rows holding several episodes, (B, T); ``reset`` (B, T) bool:
+        True where an episode starts inside a row (the LSTM state is zeroed before that step)."""
         if state is None and rep.shape[1] == 0:
             state = self.initial_state(rep.shape[0])
         # state None reaches the LSTM as the zero state (its first recurrent product is skipped)
         with self._precision(rep.device):
-            logits, value, state = self.policy_net(rep, prev_action, target, state)
+            logits, value, state = self.policy_net(rep, prev_action, target, state, reset)
             if self.config.bc_prior:
                 logits = logits + self.bc_head(rep, target)
         return logits.float(), value.float(), (state[0].float(), state[1].float())
