@@ -2,7 +2,7 @@
 
 Run: python benchmarks/bench_rl.py [--dataset datasets/build/smoke.h5] [--steps 1200]
     [--envs-per-worker 4] [--workers 1,2] [--precision auto] [--act-precision fp32]
-    [--extractor-chunk 32]
+    [--extractor-chunk 40]
 Without --dataset (and without datasets/build/smoke.h5) a synthetic dataset with the smoke
 preset's dimensions (512 x 2 x 2 features, appearance 256) is written to a temporary folder.
 The workers are the real ones (:func:`rl.worker.worker_main`: batched acting over E envs,

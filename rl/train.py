@@ -91,8 +91,9 @@ class FinetuneConfig:
     max_grad_norm: float = _help("clip each update's gradient norm to this", default=50.0)
     extractor_chunk: int = _help("windows per chunk of the update's extractor backward: its activations "
                                  "are held for this many windows at a time (peak memory), the gradient "
-                                 "is the same; 40 splits the usual 8 envs x 20 steps in four equal "
-                                 "shapes", default=40)
+                                 "is the same; 20 splits the usual 8 envs x 20 steps in eight equal "
+                                 "shapes (measured: 40 MB less per worker than 40, for ~2% of the "
+                                 "steps/s)", default=20)
     precision: str = _help("matmul precision of the extractor in the workers' update (the batched, "
                            "backpropagated pass): fp32, bf16 or auto (bf16 on CPUs with AMX)", default="auto")
     act_precision: str = _help("matmul precision of acting, validation and the update's policy (LSTM) pass: "

@@ -108,6 +108,7 @@ class LocalModels:
     def __init__(self, config: ModelConfig, precision: str, act_precision: str) -> None:
         self.train = worker_model(config, precision)
         self.flat = FlatParameters(self.train)
+        self.train.policy_net.lstm.grad_in_place = True  # into the flat gradient, no temporaries
         self.act = self.train
         if act_precision != precision:
             self.act = copy.copy(self.train)  # the same submodules and parameters

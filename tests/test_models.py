@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import itertools
 
@@ -244,6 +245,25 @@ def test_lstm_sequence_gradients_equal_stepping():
     for a, b in zip(seq, step):
         assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
     assert (seq[1][:, 1] == 0).all() and (seq[2][:, 1] == 0).all()  # row 1 reset at once: its state unused
+
+    # grad_in_place (an A3C worker's LSTM): the same gradients, added into existing buffers
+    inplace = copy.deepcopy(lstm)
+    inplace.grad_in_place = True
+    for a, b in zip(lstm.parameters(), inplace.parameters()):
+        a.grad = torch.randn_like(a)  # something to accumulate onto
+        b.grad = a.grad.clone()
+    buffers = [p.grad for p in inplace.parameters()]
+    for net in (lstm, inplace):
+        out, (h, c) = net(x, state, reset)
+        nodes, todo = set(), [out.grad_fn]
+        while todo:  # the autograd graph's node types
+            node = todo.pop()
+            nodes.add(type(node).__name__)
+            todo += [n for n, _ in node.next_functions if n is not None]
+        assert ("_SequenceProjectionBackward" in nodes) == net.grad_in_place
+        loss_of(out, h, c).backward()
+    for a, b, buf in zip(lstm.parameters(), inplace.parameters(), buffers):
+        assert b.grad is buf and torch.allclose(a.grad, b.grad, atol=1e-5, rtol=1e-4)
 
 
 def test_full_model_overfits_tiny_batch():

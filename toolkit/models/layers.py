@@ -169,8 +169,8 @@ class _Recurrence(torch.autograd.Function):
     inside a row, so several rollouts share one unpadded row), 1 elsewhere."""
 
     @staticmethod
-    def forward(ctx, xin: Tensor, w_hh: Tensor, h0: Tensor, c0: Tensor,
-                keep: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(ctx, xin: Tensor, w_hh: Tensor, h0: Tensor, c0: Tensor, keep: Tensor | None = None,
+                grad_in_place: bool = False) -> tuple[Tensor, Tensor, Tensor]:
         b, t, four_h = xin.shape
         hid = four_h // 4
         dtype = torch.promote_types(xin.dtype, torch.float32)
@@ -196,6 +196,7 @@ class _Recurrence(torch.autograd.Function):
                 h = act[:, 3] * torch.tanh(c)
                 hs[:, k] = h
         ctx.save_for_backward(w_hh, h0, c0, gates, hs, cs, keep)
+        ctx.grad_in_place = grad_in_place
         return hs, h, c
 
     @staticmethod
@@ -231,8 +232,45 @@ class _Recurrence(torch.autograd.Function):
                 kk = keep[:, k, None].to(dtype)
                 dh, dc = dh * kk, dc * kk
         d_pre = d_pre.view(b, t, 4 * hid)
-        d_w = (d_pre.reshape(-1, 4 * hid).t() @ h_prev.reshape(-1, hid)).to(w_hh.dtype)
-        return d_pre, d_w, dh.to(h0.dtype), dc.to(c0.dtype), None
+        d_w = None
+        if ctx.needs_input_grad[1]:
+            d_w = _weight_grad(w_hh, d_pre.reshape(-1, 4 * hid), h_prev.reshape(-1, hid), ctx.grad_in_place)
+        return d_pre, d_w, dh.to(h0.dtype), dc.to(c0.dtype), None, None
+
+
+def _weight_grad(weight: Tensor, grad_out: Tensor, inp: Tensor, in_place: bool) -> Tensor | None:
+    """dLoss/dW = grad_out^T @ inp, or, ``in_place`` and ``weight.grad`` an fp32 buffer, that
+    product added straight into ``weight.grad`` (returns None: autograd then accumulates
+    nothing). Saves the temporary that autograd's accumulation allocates: 17 MB for the A3C
+    policy's first LSTM layer (see :attr:`StackedLSTM.grad_in_place`)."""
+    grad = weight.grad
+    if in_place and grad is not None and grad.dtype == grad_out.dtype == inp.dtype:
+        grad.addmm_(grad_out.t(), inp)
+        return None
+    return (grad_out.t() @ inp.to(grad_out.dtype)).to(weight.dtype)
+
+
+class _SequenceProjection(torch.autograd.Function):
+    """x W^T + b over a whole sequence (B, T, In) in fp32, its weight and bias gradients
+    added in place into their ``.grad`` buffers (:func:`_weight_grad`)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        ctx.save_for_backward(x, weight, bias)
+        return F.linear(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        x, weight, bias = ctx.saved_tensors
+        g = grad.reshape(-1, grad.shape[-1])
+        need_x, need_w, need_b = ctx.needs_input_grad
+        d_x = (g @ weight).view(x.shape) if need_x else None
+        d_w = _weight_grad(weight, g, x.reshape(-1, x.shape[-1]), True) if need_w else None
+        d_b = g.sum(0) if need_b else None
+        if d_b is not None and bias.grad is not None and bias.grad.dtype == d_b.dtype:
+            bias.grad.add_(d_b)
+            d_b = None
+        return d_x, d_w, d_b
 
 
 def _reset_steps(keep: Tensor | None) -> set[int]:
@@ -252,6 +290,14 @@ class StackedLSTM(nn.Module):
     A3C update's policy pass) runs layer by layer: each layer's input projection is one
     product over all T steps, and its recurrence is :class:`_Recurrence`.
     """
+
+    grad_in_place: bool = False
+    """Sequences add their weights' gradients straight into the weights' ``.grad`` buffers
+    (when those exist, are fp32 and the pass runs in fp32) instead of returning them to
+    autograd, which would allocate each as a temporary and then add it: 29 MB of
+    temporaries in the A3C policy pass. Only for a model whose gradients are only ever taken
+    by ``backward()`` into preallocated buffers (an A3C worker's, :class:`rl.worker.
+    LocalModels`): ``torch.autograd.grad`` would not see these gradients."""
 
     def __init__(self, input_size: int, hidden: int, layers: int) -> None:
         super().__init__()
@@ -300,9 +346,15 @@ class StackedLSTM(nn.Module):
         keep = None if reset is None or not bool(reset.any()) else (~reset).to(torch.float32)
         hs, cs = [], []
         out = x
+        in_place = self.grad_in_place and torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type)
         for layer in range(layers):
-            xin = self.ih[layer](out)  # (B, T, 4H): one product over all steps
-            out, h, c = _Recurrence.apply(xin, self.hh[layer].weight, state[0][layer], state[1][layer], keep)
+            ih = self.ih[layer]
+            if in_place and ih.weight.grad is not None and out.dtype == torch.float32:
+                xin = _SequenceProjection.apply(out, ih.weight, ih.bias)
+            else:
+                xin = ih(out)  # (B, T, 4H): one product over all steps
+            out, h, c = _Recurrence.apply(xin, self.hh[layer].weight, state[0][layer], state[1][layer], keep,
+                                          in_place)
             hs.append(h)
             cs.append(c)
         return out, (torch.stack(hs), torch.stack(cs))
