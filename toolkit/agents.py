@@ -89,8 +89,13 @@ def register_checkpoint_loader(kind: str, fn: CheckpointLoader) -> None:
 
 
 def checkpoint_agent(path: str | Path, dataset, seed: int = 0) -> Agent:
-    """Load a checkpoint and dispatch on its ``"kind"``. Mismatches are a CrgnavError."""
+    """Load a checkpoint and dispatch on its ``"kind"``. Mismatches are a CrgnavError.
+
+    ``dataset`` may be any dataset with the checkpoint's observation contract
+    (:func:`toolkit.models.checkpoint.check_compatible`), not only the one it was trained on.
+    """
     from toolkit.io import load_torch
+    from toolkit.models.checkpoint import check_compatible
 
     path = Path(path)
     ckpt = load_torch(path)
@@ -104,12 +109,7 @@ def checkpoint_agent(path: str | Path, dataset, seed: int = 0) -> Agent:
             raise CrgnavError(f"cannot load {kind!r} checkpoints: {exc}") from None
     if kind not in CHECKPOINT_LOADERS:
         raise CrgnavError(f"{path}: no agent loader for checkpoint kind {kind!r}")
-    fingerprint = ckpt.get("dataset_fingerprint")
-    if fingerprint is not None and fingerprint != dataset.fingerprint:
-        raise CrgnavError(
-            f"{path} was trained on a dataset built with config {fingerprint}, "
-            f"but {dataset.path} was built with {dataset.fingerprint}"
-        )
+    check_compatible(ckpt, dataset, path)  # the same observations; the rooms may differ
     return CHECKPOINT_LOADERS[kind](ckpt, dataset, seed, path)
 
 

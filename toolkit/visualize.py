@@ -122,11 +122,7 @@ def _load_model(path: str, ds):
     from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint
 
     ckpt = load_checkpoint(path)
-    fingerprint = ckpt.get("dataset_fingerprint")
-    if fingerprint is not None and fingerprint != ds.fingerprint:
-        raise CrgnavError(f"{path} was trained on a dataset built with config {fingerprint}, "
-                          f"but {ds.path} was built with {ds.fingerprint}")
-    return ckpt, model_from_checkpoint(ckpt, ds).eval()
+    return ckpt, model_from_checkpoint(ckpt, ds, source=path).eval()  # checks the observation contract
 
 
 class _Recorder:

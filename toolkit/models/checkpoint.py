@@ -4,19 +4,112 @@ A checkpoint is a plain dict of tensors, numbers, strings and dicts (so that
 ``torch.load(weights_only=True)`` reads it)::
 
     {"kind": "pretrain" | "finetune", "model_config": ModelConfig.to_dict(),
-     "model_state": state_dict, "dataset_fingerprint": str, "dataset": path,
-     "crgnav_version": str, ...stage-specific keys (epoch, metrics, optimizer, rng...)}
+     "model_state": state_dict, "observation_contract": observation_contract(dataset),
+     "dataset_fingerprint": str, "dataset": path, "crgnav_version": str,
+     ...stage-specific keys (epoch, metrics, optimizer, rng...)}
+
+Two checks use what a checkpoint records about its dataset:
+
+- :func:`check_compatible` (loading an agent, initialising from a checkpoint): the dataset
+  must produce the same *observations*, i.e. the same ``observation_contract``: category
+  list, feature shape (C, h, w), appearance width Ca, backbone identity (a random backbone's
+  seed included) and image size. The rooms (their seed, counts, room types) and the
+  detector-noise model may differ: that is how an agent is scored on fresh rooms.
+- resuming a run compares ``dataset_fingerprint`` (the whole build config): the same dataset.
 """
 
 from __future__ import annotations
 
+import json
+import sys
 from pathlib import Path
 from typing import Any
 
+from toolkit.constants import CATEGORIES
 from toolkit.errors import CrgnavError
 from toolkit.io import load_torch, save_torch
 from toolkit.models.config import ModelConfig
 from toolkit.models.nav import NavModel, build_model
+
+CONTRACT_FIELDS = ("categories", "feature_shape", "appearance_dim", "backbone", "image_size")
+
+
+def observation_contract(dataset) -> dict[str, Any]:
+    """What a model reads from ``dataset``'s observations, as plain JSON-able values.
+
+    ``{"categories": [...], "feature_shape": [C, h, w], "appearance_dim": Ca,
+    "backbone": {"arch", "weights", "seed" | "source" | "sha256"}, "image_size": H}``; a value
+    the dataset does not record (an in-memory stand-in without file attributes) is None.
+    A backbone loaded from a file is identified by its sha256, not by where the file was.
+    """
+    attrs = getattr(dataset, "attrs", None) or {}
+    backbone = None
+    if "backbone" in attrs:
+        backbone = json.loads(attrs["backbone"])
+        if isinstance(backbone, dict):
+            backbone = {k: v for k, v in backbone.items() if k != "path"}
+    return {
+        "categories": list(json.loads(attrs["categories"])) if "categories" in attrs else list(CATEGORIES),
+        "feature_shape": [int(v) for v in dataset.feature_shape],
+        "appearance_dim": int(dataset.appearance_dim),
+        "backbone": backbone,
+        "image_size": int(attrs["image_size"]) if "image_size" in attrs else None,
+    }
+
+
+def check_compatible(checkpoint: dict, dataset, source: str | Path | None = None) -> None:
+    """Raise a one-line ``CrgnavError`` unless ``dataset`` gives the observations the model of
+    ``checkpoint`` was trained on (:func:`observation_contract`); ``source`` names the checkpoint.
+
+    Checkpoints written before the contract was recorded are checked on what their model
+    config holds (feature shape, appearance width): their backbone and image size cannot be
+    checked, and a note says so when the dataset's build config differs from theirs.
+    """
+    name = f"{source}" if source is not None else "the checkpoint"
+    have = observation_contract(dataset)
+    want = checkpoint.get("observation_contract")
+    legacy = want is None
+    if legacy:
+        cfg = checkpoint.get("model_config")
+        if cfg is None:
+            return  # not a model checkpoint: nothing recorded to check
+        want = {"feature_shape": [int(cfg.get("feature_channels", 512)), *(int(v) for v in cfg.get("feature_hw", (4, 4)))],
+                "appearance_dim": int(cfg.get("appearance_dim", 256))}
+    problems = []
+    for key in CONTRACT_FIELDS:
+        a, b = want.get(key), have[key]
+        if a is not None and b is not None and a != b:
+            problems.append(_difference(key, a, b))
+    if problems:
+        note = (" (an older checkpoint without an observation contract: its backbone and image size"
+                " cannot be checked)") if legacy else ""
+        raise CrgnavError(f"{name} does not fit the observations of {getattr(dataset, 'path', 'the dataset')}: "
+                          f"{'; '.join(problems)}{note}")
+    fingerprint = checkpoint.get("dataset_fingerprint")
+    if legacy and fingerprint is not None and fingerprint != getattr(dataset, "fingerprint", fingerprint):
+        print(f"note: {name} predates observation contracts: its backbone and image size cannot be "
+              f"checked against {getattr(dataset, 'path', 'the dataset')} (built with another config)",
+              file=sys.stderr)
+
+
+def _difference(key: str, want: Any, have: Any) -> str:
+    """One field's difference: ``key: checkpoint X, dataset Y``."""
+    if key == "categories":
+        i = next((i for i, (a, b) in enumerate(zip(want, have)) if a != b), min(len(want), len(have)))
+
+        def at(cats: list) -> str:
+            return repr(cats[i]) if i < len(cats) else f"end of the list ({len(cats)} categories)"
+
+        return f"categories differ at index {i} (checkpoint {at(want)}, dataset {at(have)})"
+    text = f"{key}: checkpoint {_show(want)}, dataset {_show(have)}"
+    if (key == "backbone" and isinstance(want, dict) and isinstance(have, dict)
+            and want.get("weights") == have.get("weights") == "random" and want.get("seed") != have.get("seed")):
+        text += " (a random backbone's seed is the dataset's build --seed)"
+    return text
+
+
+def _show(value: Any) -> str:
+    return json.dumps(value, sort_keys=True) if isinstance(value, dict | list) else repr(value)
 
 
 def save_checkpoint(path: str | Path, kind: str, model: NavModel, dataset, **extra: Any) -> None:
@@ -26,6 +119,7 @@ def save_checkpoint(path: str | Path, kind: str, model: NavModel, dataset, **ext
         "kind": kind,
         "model_config": model.config.to_dict(),
         "model_state": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "observation_contract": observation_contract(dataset),
         "dataset_fingerprint": dataset.fingerprint,
         "dataset": str(dataset.path),
         "crgnav_version": __version__,
@@ -42,16 +136,12 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> dict:
     return ckpt
 
 
-def model_from_checkpoint(ckpt: dict, dataset=None) -> NavModel:
-    """Rebuild the model of a checkpoint; check it fits ``dataset``'s observations."""
+def model_from_checkpoint(ckpt: dict, dataset=None, source: str | Path | None = None) -> NavModel:
+    """Rebuild the model of a checkpoint; check it fits ``dataset``'s observations
+    (:func:`check_compatible`)."""
     cfg = ModelConfig.from_dict(ckpt["model_config"])
     if dataset is not None:
-        c, h, w = dataset.feature_shape
-        if (cfg.feature_channels, *cfg.feature_hw) != (c, h, w) or cfg.appearance_dim != dataset.appearance_dim:
-            raise CrgnavError(
-                f"checkpoint expects features {(cfg.feature_channels, *cfg.feature_hw)} and appearance "
-                f"{cfg.appearance_dim}, but {dataset.path} has {(c, h, w)} and {dataset.appearance_dim}"
-            )
+        check_compatible(ckpt, dataset, source)
     model = build_model(cfg)
     missing, unexpected = model.load_state_dict(ckpt["model_state"], strict=False)
     if missing or unexpected:

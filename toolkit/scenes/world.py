@@ -133,6 +133,9 @@ class SceneWorld:
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(s, s, 4)[:, :, :3].copy()
         zbuf = np.asarray(zbuf, dtype=np.float32).reshape(s, s)
         depth = (FAR * NEAR / (FAR - (FAR - NEAR) * zbuf)).astype(np.float32)
+        # A triangle that TinyRenderer fails to clip can still leave a non-finite pixel;
+        # it reads as the far plane, so no stored depth or distance is ever NaN or inf.
+        depth[~np.isfinite(depth)] = FAR
         seg = np.asarray(seg, dtype=np.int64).reshape(s, s) + 1
         return Frame(rgb=rgb, depth=depth, distance=depth * self._ray_scale,
                      instance=self._instance_lut[seg], category=self._category_lut[seg])
