@@ -7,10 +7,13 @@ import json
 import numpy as np
 import pytest
 
+from toolkit.acting import choose_actions, done_allowed, seeded_generator
 from toolkit.agents import ExpertAgent, RandomAgent, load_agent, register_checkpoint_loader
 from toolkit.cli import main
+from toolkit.constants import DONE, NUM_ACTIONS, ROTATE_LEFT, max_episode_steps
 from toolkit.errors import CrgnavError
 from toolkit.evaluate import evaluate_agent, play_episodes, split_episodes
+from toolkit.metrics import LOOP_DISTINCT_STATES
 from toolkit.offline.dataset import open_dataset
 from toolkit.offline.expert import optimal_actions
 
@@ -100,6 +103,9 @@ def test_cli_expert_json(synthetic_dataset, tmp_path, capsys):
             assert m[key] == 1.0 and m[f"{key}_std"] == 0.0
         assert m["episodes"] > 0
     assert set(result["per_room_type"]) == {"kitchen", "living_room"}
+    assert result["acting"] is None and result["done_mask"] is None  # no acting modes for the expert
+    assert result["failures"]["success"] == 1.0 and result["failures"]["timeout"] == 0.0
+    assert "acting n/a" in printed and "Ends: success 100.0%" in printed
 
 
 def test_cli_episodes_limit(synthetic_dataset, tmp_path, capsys):
@@ -115,6 +121,7 @@ def test_cli_episodes_limit(synthetic_dataset, tmp_path, capsys):
     (["--split", "train", "--agent", "expert"], "no train episodes"),
     (["--split", "val", "--agent", "nonsense"], "unknown agent"),
     (["--split", "val", "--agent", "expert", "--runs", "0"], "--runs"),
+    (["--split", "val", "--agent", "expert", "--done-mask"], "--done-mask"),
 ])
 def test_cli_errors_are_one_line(synthetic_dataset, tmp_path, capsys, args, message):
     if "--dataset" not in args:
@@ -138,6 +145,263 @@ def test_checkpoint_agents(synthetic, tmp_path):
         load_agent(str(ckpt), synthetic)
     register_checkpoint_loader("unit-test", lambda c, ds, seed, path: ExpertAgent(ds))
     assert isinstance(load_agent(str(ckpt), synthetic), ExpertAgent)
-    torch.save({"kind": "unit-test", "dataset_fingerprint": "other"}, ckpt)
-    with pytest.raises(CrgnavError, match="built with config"):
+    torch.save({"kind": "unit-test", "dataset_fingerprint": "other"}, ckpt)  # other rooms: fine
+    assert isinstance(load_agent(str(ckpt), synthetic), ExpertAgent)
+    torch.save({"kind": "unit-test", "observation_contract": {"appearance_dim": 999}}, ckpt)
+    with pytest.raises(CrgnavError, match="appearance_dim: checkpoint 999"):
         load_agent(str(ckpt), synthetic)
+
+
+# ---------------------------------------------------------------------- acting modes
+
+TINY = dict(seq_len=2, hidden=32, d_model=32, ffn_dim=32, bc_hidden=32, precision="fp32")
+
+
+def _model(ds, seed=0):
+    from toolkit.models import ModelConfig, build_model
+
+    return build_model(ModelConfig.for_dataset(ds, **TINY), seed=seed)
+
+
+def _neural(kind, ds, **kw):
+    if kind == "bc":
+        from pretrain.agent import BCAgent
+
+        return BCAgent(_model(ds), ds, **kw)
+    from rl.agent import A3CAgent
+
+    return A3CAgent(_model(ds), ds, **kw)
+
+
+class _Trace:
+    """Records (state, action) per episode; passes acting / done_mask through to the agent."""
+
+    def __init__(self, agent):
+        self.agent, self.trace = agent, {}
+
+    def reset(self, targets, seed):
+        self.trace = {i: [] for i in range(len(targets))}
+        self.agent.reset(targets, seed)
+
+    def act(self, rows, states, targets, prev, history):
+        a = np.asarray(self.agent.act(rows, states, targets, prev, history))
+        for r, s, x in zip(rows.tolist(), states.tolist(), a.tolist()):
+            self.trace[r].append((s, x))
+        return a
+
+
+def _play(ds, agent, seed, split="val", limit=None):
+    rec = _Trace(agent)
+    results = play_episodes(ds, split, rec, seed, split_episodes(ds, split, limit))
+    return results, rec.trace
+
+
+def test_choose_actions_greedy_sample_and_mask():
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(200, NUM_ACTIONS, generator=g) * 3
+    assert (choose_actions(logits, "greedy") == logits.argmax(-1).numpy()).all()
+    a = choose_actions(logits, "sample", seeded_generator(7))
+    assert (a == choose_actions(logits, "sample", seeded_generator(7))).all()
+    assert (a != choose_actions(logits, "sample", seeded_generator(8))).any()
+    assert (a != logits.argmax(-1).numpy()).any()  # a draw, not the argmax
+    # Done's logit is the largest everywhere; the mask forbids it on the odd rows
+    logits[:, DONE] = 20.0
+    allowed = np.arange(200) % 2 == 0
+    for mode in ("greedy", "sample"):
+        got = choose_actions(logits, mode, seeded_generator(1), allowed)
+        assert (got[~allowed] != DONE).all() and (got[allowed] == DONE).all()
+    unmasked = choose_actions(logits.bfloat16(), "greedy")  # autocast logits are fine
+    assert (unmasked == DONE).all()
+    with pytest.raises(ValueError):
+        choose_actions(logits, "softmax")
+
+
+@pytest.mark.parametrize("kind", ["bc", "a3c"])
+def test_sampled_runs_are_seeded_and_differ(synthetic, kind):
+    agent = _neural(kind, synthetic, acting="sample")
+    _, a = _play(synthetic, agent, 11, limit=6)
+    _, b = _play(synthetic, agent, 11, limit=6)
+    _, c = _play(synthetic, agent, 12, limit=6)
+    assert a == b
+    assert a != c
+    # the same through evaluate_agent: runs with seeds S, S+1 differ, the whole is reproducible
+    r1 = evaluate_agent(synthetic, "val", agent, runs=2, seed=11, episodes_limit=6)
+    r2 = evaluate_agent(synthetic, "val", _neural(kind, synthetic, acting="greedy"), runs=2, seed=11,
+                        episodes_limit=6)  # evaluate_agent's acting="sample" applies, not the agent's
+    assert r1 == r2 and r1["runs"] == 2 and r1["acting"] == "sample" and r1["done_mask"] is False
+
+
+@pytest.mark.parametrize("kind", ["bc", "a3c"])
+def test_greedy_is_argmax_and_runs_once(synthetic, kind):
+    import torch
+
+    agent = _neural(kind, synthetic, acting="greedy")
+    episodes = split_episodes(synthetic, "val")
+    starts, targets = episodes[:, 1].astype(np.int64), episodes[:, 2].astype(np.int64)
+    rows = np.arange(len(episodes))
+    agent.reset(targets, 0)
+    got = agent.act(rows, starts, targets, np.full(len(rows), -1), [[int(s)] for s in starts])
+    with torch.inference_mode():
+        if kind == "bc":
+            from pretrain.train import batch_logits
+
+            logits = batch_logits(agent.model, synthetic, np.repeat(starts[:, None], 2, 1), targets)
+        else:
+            from toolkit.models.inputs import gather, window_ids
+
+            obs = gather(synthetic, np.stack([window_ids([int(s)], 2) for s in starts]), targets)
+            prev = torch.full((len(rows), 1), NUM_ACTIONS)  # "no previous action"
+            state = agent.model.initial_state(len(rows))
+            logits = agent.model.policy(agent.model.represent(obs), prev, obs.target, state)[0][:, 0]
+    assert (got == logits.argmax(-1).numpy()).all()
+    _, a = _play(synthetic, agent, 1, limit=6)
+    _, b = _play(synthetic, agent, 2, limit=6)
+    assert a == b  # greedy ignores the seed
+    res = evaluate_agent(synthetic, "val", agent, runs=3, seed=0, episodes_limit=6, acting="greedy")
+    assert res["runs"] == 1 and res["runs_requested"] == 3 and len(res["per_run"]) == 1
+    assert res["acting"] == "greedy" and agent.acting == "greedy"
+
+
+class _DoneFirst:
+    """A policy whose Done logit dominates: plays Done at once unless the mask forbids it."""
+
+    name = "done-first"
+
+    def __init__(self, ds):
+        self.dataset, self.acting, self.done_mask = ds, "greedy", False
+
+    def reset(self, targets, seed):
+        self.generator = seeded_generator(seed)
+
+    def act(self, rows, states, targets, prev, history):
+        import torch
+
+        logits = torch.zeros(len(rows), NUM_ACTIONS)
+        logits[:, DONE] = 5.0
+        logits[:, ROTATE_LEFT] = 1.0
+        allowed = done_allowed(self.dataset, states, targets) if self.done_mask else None
+        return choose_actions(logits, self.acting, self.generator, allowed)
+
+
+def test_done_mask_never_plays_done_out_of_view(synthetic):
+    present = synthetic.present
+    for agent in (_DoneFirst(synthetic), _neural("bc", synthetic), _neural("a3c", synthetic)):
+        agent.done_mask = False
+        _, free = _play(synthetic, agent, 0)
+        if isinstance(agent, _DoneFirst):  # without the mask it does play Done out of view
+            assert any(a == DONE and not present[s, synthetic.episodes["val"][i, 2]]
+                       for i, t in free.items() for s, a in t)
+        agent.done_mask = True
+        for acting in ("greedy", "sample"):
+            agent.acting = acting
+            results, trace = _play(synthetic, agent, 0)
+            targets = synthetic.episodes["val"][:, 2]
+            dones = [(s, targets[i]) for i, t in trace.items() for s, a in t if a == DONE]
+            assert all(present[s, t] for s, t in dones)
+            assert all(r.done_in_view in (None, True) for r in results)
+    res = evaluate_agent(synthetic, "val", _DoneFirst(synthetic), done_mask=True)
+    assert res["failures"]["done_target_out_of_view"] == 0.0 and res["done_mask"] is True
+    res = evaluate_agent(synthetic, "val", _DoneFirst(synthetic), done_mask=False)
+    assert res["failures"]["done_target_out_of_view"] > 0.0
+
+
+def test_done_mask_needs_a_policy(synthetic):
+    for spec in ("random", "expert"):
+        with pytest.raises(CrgnavError, match="--done-mask"):
+            evaluate_agent(synthetic, "val", spec, done_mask=True)
+    res = evaluate_agent(synthetic, "val", "expert", acting="greedy", runs=2)  # ignored, not an error
+    assert res["acting"] is None and res["done_mask"] is None and res["runs"] == 2
+    with pytest.raises(CrgnavError, match="acting mode"):
+        evaluate_agent(synthetic, "val", "expert", acting="softmax")
+
+
+# ---------------------------------------------------------------------- failure breakdown
+class _Always:
+    def __init__(self, action):
+        self.action, self.name = action, f"always-{action}"
+
+    def reset(self, targets, seed):
+        pass
+
+    def act(self, rows, states, targets, prev, history):
+        return np.full(len(rows), self.action)
+
+
+def test_failure_breakdown_of_always_done(synthetic):
+    eps = split_episodes(synthetic, "val")
+    starts, targets = eps[:, 1], eps[:, 2]
+    goal = synthetic.goal[starts, targets]
+    seen = synthetic.present[starts, targets].astype(bool)
+    results = play_episodes(synthetic, "val", _Always(DONE), 0, eps)
+    assert [r.outcome for r in results] == ["success" if g else "done_not_goal" for g in goal]
+    assert all(r.length == 1 and r.distinct_states == 1 for r in results)
+    assert [r.done_in_view for r in results] == seen.tolist()
+    f = evaluate_agent(synthetic, "val", _Always(DONE))["failures"]
+    assert f["success"] == pytest.approx(goal.mean())
+    assert f["done_not_goal"] == pytest.approx(1 - goal.mean()) and f["done_not_goal"] > 0.5
+    assert f["done_target_out_of_view"] == pytest.approx((~goal & ~seen).mean())
+    assert f["timeout"] == 0.0 and f["looping"] == 0.0
+    assert f["failures_target_seen"] == pytest.approx(seen[~goal].mean())
+    assert f["episodes"] == len(eps)
+
+
+def test_failure_breakdown_of_turning_in_place(synthetic):
+    eps = split_episodes(synthetic, "val")
+    results = play_episodes(synthetic, "val", _Always(ROTATE_LEFT), 0, eps)
+    for r, e in zip(results, eps):
+        assert r.outcome == "timeout" and r.done_in_view is None and not r.success
+        assert r.distinct_states == 8 < LOOP_DISTINCT_STATES  # 8 rotations, one horizon
+        assert r.length == max_episode_steps("val", r.room_type)
+        ring = [int(e[1])]
+        for _ in range(7):
+            ring.append(int(synthetic.transitions[ring[-1], ROTATE_LEFT]))
+        assert r.target_seen == bool(synthetic.present[ring, e[2]].any())
+    res = evaluate_agent(synthetic, "val", _Always(ROTATE_LEFT), runs=2)
+    f = res["failures"]
+    assert f["timeout"] == 1.0 and f["looping"] == 1.0 and f["success"] == 0.0 and f["done_not_goal"] == 0.0
+    assert f["runs"] == 2
+    # the expert succeeds everywhere: nothing failed, so no share of failures
+    f = evaluate_agent(synthetic, "val", "expert")["failures"]
+    assert f["success"] == 1.0 and f["failures_target_seen"] is None
+
+
+# ---------------------------------------------------------------------- CLI: acting, failures
+@pytest.fixture(scope="module")
+def bc_checkpoint(synthetic, tmp_path_factory):
+    from toolkit.models.checkpoint import save_checkpoint
+
+    path = tmp_path_factory.mktemp("bc") / "bc.pt"
+    save_checkpoint(path, "pretrain", _model(synthetic, seed=3), synthetic)
+    return path
+
+
+def test_cli_acting_modes_json(synthetic_dataset, bc_checkpoint, tmp_path, capsys):
+    base = ["evaluate", "--dataset", str(synthetic_dataset), "--split", "val", "--agent", str(bc_checkpoint),
+            "--episodes-limit", "6", "--runs", "3"]
+    out = tmp_path / "greedy.json"
+    assert main([*base, "--acting", "greedy", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "note: greedy acting is deterministic, so 1 run instead of 3" in printed
+    assert "acting greedy, done mask off, 1 run(s)" in printed and "Ends: success" in printed
+    g = json.loads(out.read_text())
+    assert (g["acting"], g["done_mask"], g["runs"], g["runs_requested"]) == ("greedy", False, 1, 3)
+    f = g["failures"]
+    assert f["success"] + f["done_not_goal"] + f["timeout"] == pytest.approx(1.0)
+    assert f["success"] == pytest.approx(g["overall"]["sr"])
+    out = tmp_path / "sample.json"
+    assert main([*base, "--done-mask", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "acting sample, done mask on, 3 run(s)" in printed and "note:" not in printed
+    s = json.loads(out.read_text())
+    assert (s["acting"], s["done_mask"], s["runs"], len(s["per_run"])) == ("sample", True, 3, 3)
+    assert s["failures"]["done_target_out_of_view"] == 0.0
+
+
+def test_cli_unknown_acting_is_one_line(synthetic_dataset, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["evaluate", "--dataset", str(synthetic_dataset), "--agent", "expert", "--acting", "softmax"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--acting" in err[0] and "greedy" in err[0]

@@ -1,4 +1,5 @@
-"""SR / SPL by hand, the L_opt >= 5 subset, per room type, mean and std over runs, the table."""
+"""SR / SPL by hand, the L_opt >= 5 subset, per room type, mean and std over runs, the table;
+the failure breakdown by hand."""
 
 from __future__ import annotations
 
@@ -6,7 +7,16 @@ import math
 
 import pytest
 
-from toolkit.metrics import EpisodeResult, aggregate_runs, format_table, spl, summarize
+from toolkit.metrics import (
+    LOOP_DISTINCT_STATES,
+    EpisodeResult,
+    aggregate_failures,
+    aggregate_runs,
+    failure_breakdown,
+    format_table,
+    spl,
+    summarize,
+)
 
 
 def test_spl_by_hand():
@@ -75,3 +85,66 @@ def test_format_table_is_paper_shaped():
     assert f"{100 * sr:.1f}({100 * agg['overall']['sr_std']:.1f})" in overall
     assert f"{agg['overall']['spl']:.3f}(" in overall
     assert not math.isnan(agg["overall"]["spl_std"])
+
+
+def _ep(outcome, in_view=None, distinct=20, seen=False):
+    return EpisodeResult(outcome == "success", 5, 3, "kitchen", outcome=outcome, done_in_view=in_view,
+                         distinct_states=distinct, target_seen=seen)
+
+
+FAILURES = [
+    _ep("success", in_view=True, seen=True),
+    _ep("success", in_view=True, seen=True),
+    _ep("done_not_goal", in_view=True, seen=True),  # Done near the target, not close enough
+    _ep("done_not_goal", in_view=False, seen=True),  # saw it earlier, stopped elsewhere
+    _ep("done_not_goal", in_view=False, seen=False),
+    _ep("timeout", distinct=LOOP_DISTINCT_STATES - 1, seen=False),  # looping
+    _ep("timeout", distinct=LOOP_DISTINCT_STATES, seen=True),  # wandering, not looping
+    _ep("timeout", distinct=3, seen=False),  # looping
+]
+
+
+def test_failure_breakdown_by_hand():
+    f = failure_breakdown(FAILURES)
+    assert f["episodes"] == 8
+    assert f["success"] == 2 / 8 and f["done_not_goal"] == 3 / 8 and f["timeout"] == 3 / 8
+    assert f["done_target_out_of_view"] == 2 / 8  # of all episodes, a subset of done_not_goal
+    assert f["looping"] == 2 / 8  # fewer than LOOP_DISTINCT_STATES distinct states
+    assert f["failures_target_seen"] == 3 / 6  # of the 6 failures, not of all episodes
+    assert failure_breakdown(FAILURES[:2])["failures_target_seen"] is None  # nothing failed
+
+
+def test_failure_breakdown_missing_fields():
+    # an unrecorded detection (dataset without detections) makes only its fractions unknown
+    f = failure_breakdown([_ep("done_not_goal", in_view=None, seen=None), _ep("timeout", distinct=None)])
+    assert f["done_not_goal"] == 0.5 and f["timeout"] == 0.5
+    assert f["done_target_out_of_view"] is None and f["looping"] is None and f["failures_target_seen"] is None
+    with pytest.raises(ValueError, match="outcome"):
+        failure_breakdown(RESULTS)  # old-style results (no outcome) still construct, but do not break down
+    with pytest.raises(ValueError):
+        failure_breakdown([])
+    with pytest.raises(ValueError, match="contradicts"):
+        EpisodeResult(True, 3, 3, "kitchen", outcome="timeout")
+    with pytest.raises(ValueError, match="outcome must be"):
+        EpisodeResult(False, 3, 3, "kitchen", outcome="lost")
+
+
+def test_aggregate_failures_is_the_mean_over_runs():
+    a = failure_breakdown(FAILURES)
+    b = failure_breakdown([_ep("success")] * 8)  # nothing failed: failures_target_seen None
+    agg = aggregate_failures([a, b])
+    assert agg["runs"] == 2 and agg["episodes"] == 8
+    assert agg["success"] == pytest.approx((2 / 8 + 1) / 2)
+    assert agg["timeout"] == pytest.approx(3 / 16) and agg["looping"] == pytest.approx(1 / 8)
+    assert agg["failures_target_seen"] == 0.5  # over the runs where it is defined
+    with pytest.raises(ValueError):
+        aggregate_failures([])
+
+
+def test_format_table_failure_line():
+    agg = aggregate_runs([summarize(FAILURES)])
+    assert "Ends:" not in format_table(agg)  # callers without failures get the table unchanged
+    agg["failures"] = aggregate_failures([failure_breakdown(FAILURES)])
+    last = format_table(agg, title="t").splitlines()[-1]
+    assert last.startswith("Ends: success 25.0%, Done off goal 37.5% (target not in view 25.0%)")
+    assert "timeout 37.5%" in last and "25.0%);" in last and "target seen in 50.0% of failures" in last

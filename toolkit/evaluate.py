@@ -1,12 +1,23 @@
 """``toolkit evaluate``: play a split's fixed episodes with an agent, print the paper's table.
 
     toolkit evaluate --dataset smoke.h5 --split val --agent expert --json val.json
+    toolkit evaluate --dataset smoke.h5 --split val --agent best.pt --acting greedy --done-mask
 
 All episodes of the split run in lockstep over global state ids, with the same transition
 rule as the environment (:func:`toolkit.env.step_states`), so a neural agent runs one batched
-forward pass per step. Run r (of ``--runs R``) uses seed ``S + r``; a deterministic agent
-gives R identical runs. :func:`evaluate_agent` is the same evaluation as a function, for
-periodic validation inside training loops.
+forward pass per step. Run r (of ``--runs R``) uses seed ``S + r``.
+
+A checkpoint agent acts by ``--acting sample`` (the default: a draw from the policy's
+softmax, seeded by the run's seed, so runs differ and each is reproducible) or ``greedy``
+(argmax; deterministic, so R runs would be identical: it runs once and says so);
+``--done-mask`` forbids Done where the target is not detected (:mod:`toolkit.acting`). The
+random and expert agents have no logits: acting modes do not apply to them, and
+``--done-mask`` is an error.
+
+Besides SR / SPL, every run's episodes are broken down by how they ended
+(:func:`toolkit.metrics.failure_breakdown`; the mean over runs is under ``"failures"``).
+:func:`evaluate_agent` is the same evaluation as a function, for periodic validation inside
+training loops.
 """
 
 from __future__ import annotations
@@ -16,9 +27,17 @@ from pathlib import Path
 
 import numpy as np
 
+from toolkit.acting import ACTING_MODES, check_acting
 from toolkit.constants import SPLITS, max_episode_steps
 from toolkit.errors import CrgnavError
-from toolkit.metrics import EpisodeResult, aggregate_runs, format_table, summarize
+from toolkit.metrics import (
+    EpisodeResult,
+    aggregate_failures,
+    aggregate_runs,
+    failure_breakdown,
+    format_table,
+    summarize,
+)
 
 
 def _dataset(dataset, split: str):
@@ -47,7 +66,11 @@ def split_episodes(dataset, split: str, limit: int | None = None) -> np.ndarray:
 
 def play_episodes(dataset, split: str, agent, seed: int, episodes: np.ndarray,
                   progress=None) -> list[EpisodeResult]:
-    """Play ``episodes`` (rows of :func:`split_episodes`) in lockstep; one result per row."""
+    """Play ``episodes`` (rows of :func:`split_episodes`) in lockstep; one result per row.
+
+    Each result records how the episode ended and, where the dataset has detections
+    (``dataset.present``), whether the target was in view at Done and at any visited state.
+    """
     from toolkit.env import step_states
 
     scenes = episodes[:, 0]
@@ -59,6 +82,7 @@ def play_episodes(dataset, split: str, agent, seed: int, episodes: np.ndarray,
     success = np.zeros(n, bool)
     running = np.ones(n, bool)
     prev = np.full(n, -1, np.int64)
+    called_done = np.zeros(n, bool)
     history = [[int(s)] for s in states]
     agent.reset(targets, seed)
     while running.any():
@@ -71,6 +95,7 @@ def play_episodes(dataset, split: str, agent, seed: int, episodes: np.ndarray,
         states[rows] = nxt
         length[rows] += 1
         success[rows] = succ
+        called_done[rows] = done  # Done keeps the state: states[i] is where it was played
         prev[rows] = actions
         for r, s in zip(rows[~done].tolist(), nxt[~done].tolist()):
             history[r].append(s)
@@ -78,40 +103,81 @@ def play_episodes(dataset, split: str, agent, seed: int, episodes: np.ndarray,
         running[ended] = False
         if progress is not None and len(ended):
             progress.update(len(ended))
-    return [
-        EpisodeResult(success=bool(success[i]), length=int(length[i]), l_opt=int(episodes[i, 3]),
-                      room_type=dataset.scenes[scenes[i]].room_type,
-                      scene=dataset.scenes[scenes[i]].scene_id, target=int(targets[i]),
-                      start=int(episodes[i, 1]))
-        for i in range(n)
-    ]
+    present = dataset.present
+    outcome = np.where(success, "success", np.where(called_done, "done_not_goal", "timeout"))
+    results = []
+    for i in range(n):
+        visited = np.asarray(history[i], np.int64)
+        seen = in_view = None
+        if present is not None:
+            seen = bool(present[visited, targets[i]].any())
+            in_view = bool(present[states[i], targets[i]]) if called_done[i] else None
+        results.append(EpisodeResult(
+            success=bool(success[i]), length=int(length[i]), l_opt=int(episodes[i, 3]),
+            room_type=dataset.scenes[scenes[i]].room_type, scene=dataset.scenes[scenes[i]].scene_id,
+            target=int(targets[i]), start=int(episodes[i, 1]), outcome=str(outcome[i]),
+            done_in_view=in_view, distinct_states=len(np.unique(visited)), target_seen=seen))
+    return results
+
+
+def has_acting(agent) -> bool:
+    """Whether ``agent`` turns logits into actions with acting modes (checkpoint agents)."""
+    return hasattr(agent, "acting") and hasattr(agent, "done_mask")
 
 
 def evaluate_agent(dataset, split: str, agent, runs: int = 1, seed: int = 0,
-                   episodes_limit: int | None = None, progress: bool = False) -> dict:
+                   episodes_limit: int | None = None, progress: bool = False,
+                   acting: str = "sample", done_mask: bool = False) -> dict:
     """Mean and std over ``runs`` of every metric on the split's fixed episodes.
 
     ``dataset``: a path or an :class:`OfflineDataset`; ``agent``: an agent object or a
-    :func:`toolkit.agents.load_agent` spec. Returns :func:`toolkit.metrics.aggregate_runs`'s
-    dict plus ``"per_run"`` (each run's overall metrics).
+    :func:`toolkit.agents.load_agent` spec. ``acting`` (``"sample"`` or ``"greedy"``) and
+    ``done_mask`` are set on an agent with those attributes for this evaluation (and put
+    back after it); an agent without them (random, expert) ignores ``acting``, and
+    ``done_mask=True`` is a CrgnavError for it. A greedy checkpoint agent is deterministic,
+    so it plays once whatever ``runs`` says.
+
+    Returns :func:`toolkit.metrics.aggregate_runs`'s dict (``"runs"``: the runs played) plus
+    ``"per_run"`` (each run's overall metrics), ``"failures"``
+    (:func:`toolkit.metrics.aggregate_failures`), ``"acting"`` and ``"done_mask"`` (``None``
+    for an agent without acting modes) and ``"runs_requested"``.
     """
     from toolkit.agents import load_agent
 
     if runs < 1:
         raise CrgnavError("--runs must be at least 1")
+    check_acting(acting)
     dataset = _dataset(dataset, split)
     episodes = split_episodes(dataset, split, episodes_limit)
     if isinstance(agent, str):
         agent = load_agent(agent, dataset, seed)
+    neural = has_acting(agent)
+    if done_mask and not neural:
+        raise CrgnavError(f"--done-mask needs an agent with a policy (a checkpoint); "
+                          f"{getattr(agent, 'name', type(agent).__name__)} has none")
+    played = 1 if neural and acting == "greedy" else runs
     from tqdm.auto import tqdm
 
-    summaries = []
-    with tqdm(total=runs * len(episodes), unit="episode", desc=f"evaluate {split}",
-              disable=None if progress else True, leave=False) as bar:
-        for r in range(runs):
-            summaries.append(summarize(play_episodes(dataset, split, agent, seed + r, episodes, bar)))
+    saved = (agent.acting, agent.done_mask) if neural else None
+    summaries, breakdowns = [], []
+    try:
+        if neural:
+            agent.acting, agent.done_mask = acting, bool(done_mask)
+        with tqdm(total=played * len(episodes), unit="episode", desc=f"evaluate {split}",
+                  disable=None if progress else True, leave=False) as bar:
+            for r in range(played):
+                results = play_episodes(dataset, split, agent, seed + r, episodes, bar)
+                summaries.append(summarize(results))
+                breakdowns.append(failure_breakdown(results))
+    finally:
+        if saved is not None:
+            agent.acting, agent.done_mask = saved
     out = aggregate_runs(summaries)
     out["per_run"] = [s["overall"] for s in summaries]
+    out["failures"] = aggregate_failures(breakdowns)
+    out["acting"] = acting if neural else None
+    out["done_mask"] = bool(done_mask) if neural else None
+    out["runs_requested"] = runs
     return out
 
 
@@ -120,11 +186,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, help="dataset file (HDF5)")
     parser.add_argument("--split", default="val", help="val or test (default val); train has no fixed episodes")
     parser.add_argument("--agent", required=True, help="'random', 'expert' or a checkpoint file")
-    parser.add_argument("--runs", type=int, default=1, help="repeat R times with seeds S..S+R-1 (default 1)")
+    parser.add_argument("--runs", type=int, default=1,
+                        help="repeat R times with seeds S..S+R-1 (default 1; a greedy checkpoint agent runs once)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     parser.add_argument("--json", default=None, metavar="OUT", help="also write the results as JSON (atomic)")
     parser.add_argument("--episodes-limit", type=int, default=None, metavar="K",
                         help="only the first K episodes of the split (a quick look)")
+    parser.add_argument("--acting", choices=ACTING_MODES, default="sample",
+                        help="checkpoint agents: sample from the policy's softmax, seeded per run "
+                             "(default), or greedy argmax (deterministic: one run)")
+    parser.add_argument("--done-mask", action="store_true",
+                        help="checkpoint agents: forbid Done unless the target is detected in the frame")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -138,14 +210,26 @@ def run(args: argparse.Namespace) -> int:
 
     agent = load_agent(args.agent, dataset, args.seed)
     result = evaluate_agent(dataset, args.split, agent, runs=args.runs, seed=args.seed,
-                            episodes_limit=args.episodes_limit, progress=True)
-    title = f"{args.agent} on {args.dataset} [{args.split}], {args.runs} run(s), seed {args.seed}"
+                            episodes_limit=args.episodes_limit, progress=True,
+                            acting=args.acting, done_mask=args.done_mask)
+    if result["runs"] < args.runs:
+        print(f"note: greedy acting is deterministic, so 1 run instead of {args.runs} (use --acting sample "
+              "for the spread over runs)")
+    if result["acting"] is None:
+        mode = "acting n/a"
+    else:
+        mode = f"acting {result['acting']}, done mask {'on' if result['done_mask'] else 'off'}"
+    title = f"{args.agent} on {args.dataset} [{args.split}], {mode}, {result['runs']} run(s), seed {args.seed}"
     print(format_table(result, title=title))
     if args.json:
         payload = {
             "overall": result["overall"],
             "per_room_type": result["per_room_type"],
+            "failures": result["failures"],
             "runs": result["runs"],
+            "runs_requested": result["runs_requested"],
+            "acting": result["acting"],
+            "done_mask": result["done_mask"],
             "agent": args.agent,
             "dataset": str(args.dataset),
             "dataset_fingerprint": dataset.fingerprint,

@@ -10,6 +10,10 @@ Over repeated runs the paper reports "variances in parentheses"; the numbers it 
 the *sample* standard deviation over runs (``ddof=1``: the runs are a sample of the agent's
 behaviour); it is 0 for a single run. A metric over an empty subset (no episode with
 L_opt >= 5) is ``None``, and a table shows it as ``-``.
+
+:func:`failure_breakdown` says how episodes end: success, Done away from a goal (and whether
+the target was in view there), or the step limit (and whether the agent was looping), with
+the share of failures in which the target was detected at some step.
 """
 
 from __future__ import annotations
@@ -21,11 +25,25 @@ from dataclasses import dataclass
 from toolkit.constants import LONG_EPISODE_L_OPT, ROOM_TYPES
 
 METRICS = ("sr", "spl", "sr_l5", "spl_l5")
+# How an episode ends: Done at a goal, Done anywhere else, or the step limit.
+OUTCOMES = ("success", "done_not_goal", "timeout")
+# A timed-out episode that visited fewer distinct states than this is "looping": a fifth of
+# the 50-step limit (10 states: e.g. turning in place visits only 8 rotations x 1 horizon).
+LOOP_DISTINCT_STATES = 10
+FAILURE_KEYS = ("success", "done_not_goal", "done_target_out_of_view", "timeout", "looping",
+                "failures_target_seen")
 
 
 @dataclass(frozen=True)
 class EpisodeResult:
-    """One played episode. ``length`` counts actions including Done."""
+    """One played episode. ``length`` counts actions including Done.
+
+    The failure fields (``None``: not recorded, as by older callers or a dataset opened
+    without detections): ``outcome`` one of :data:`OUTCOMES`; ``done_in_view`` whether the
+    target was detected at the state where Done was played (``None`` without a Done);
+    ``distinct_states`` how many different states the episode visited (start included);
+    ``target_seen`` whether the target was detected at any visited state.
+    """
 
     success: bool
     length: int
@@ -34,6 +52,17 @@ class EpisodeResult:
     scene: str = ""
     target: int = -1
     start: int = -1
+    outcome: str | None = None
+    done_in_view: bool | None = None
+    distinct_states: int | None = None
+    target_seen: bool | None = None
+
+    def __post_init__(self) -> None:
+        if self.outcome is not None:
+            if self.outcome not in OUTCOMES:
+                raise ValueError(f"outcome must be one of {OUTCOMES} (got {self.outcome!r})")
+            if (self.outcome == "success") != bool(self.success):
+                raise ValueError(f"outcome {self.outcome!r} contradicts success={self.success}")
 
 
 def spl(success: bool, length: int, l_opt: int) -> float:
@@ -113,6 +142,77 @@ def aggregate_runs(summaries: Sequence[dict]) -> dict:
     }
 
 
+def _fraction(flags: list[bool | None], of: int) -> float | None:
+    if of == 0:
+        return None
+    if any(f is None for f in flags):
+        return None
+    return sum(bool(f) for f in flags) / of
+
+
+def failure_breakdown(results: Sequence[EpisodeResult]) -> dict:
+    """How the episodes of one run ended, as fractions of all episodes (plus one of failures).
+
+    - ``success``, ``done_not_goal`` (Done at a non-goal state), ``timeout`` (the step limit):
+      they sum to 1;
+    - ``done_target_out_of_view``: Done at a non-goal state where the target was not
+      detected (a subset of ``done_not_goal``);
+    - ``looping``: timed out having visited fewer than :data:`LOOP_DISTINCT_STATES` distinct
+      states (a subset of ``timeout``);
+    - ``failures_target_seen``: the fraction *of the failed episodes* in which the target was
+      detected at some visited state (``None`` when nothing failed);
+    - ``episodes``: how many.
+
+    A fraction that needs a field some result did not record is ``None``; results without
+    an ``outcome`` are a ValueError.
+    """
+    results = list(results)
+    if not results:
+        raise ValueError("failure_breakdown needs at least one episode")
+    if any(r.outcome is None for r in results):
+        raise ValueError("failure_breakdown needs episode results with an outcome (play_episodes records it)")
+    n = len(results)
+    by = {o: [r for r in results if r.outcome == o] for o in OUTCOMES}
+    failed = by["done_not_goal"] + by["timeout"]
+    return {
+        "success": len(by["success"]) / n,
+        "done_not_goal": len(by["done_not_goal"]) / n,
+        "done_target_out_of_view": _fraction(
+            [None if r.done_in_view is None else not r.done_in_view for r in by["done_not_goal"]], n),
+        "timeout": len(by["timeout"]) / n,
+        "looping": _fraction([None if r.distinct_states is None else r.distinct_states < LOOP_DISTINCT_STATES
+                              for r in by["timeout"]], n),
+        "failures_target_seen": _fraction([r.target_seen for r in failed], len(failed)),
+        "episodes": n,
+    }
+
+
+def aggregate_failures(breakdowns: Sequence[dict]) -> dict:
+    """The mean over runs of each :func:`failure_breakdown` fraction (over the runs where it
+    is defined; ``None`` when it is in none), plus ``episodes`` and ``runs``."""
+    breakdowns = list(breakdowns)
+    if not breakdowns:
+        raise ValueError("aggregate_failures needs at least one run")
+    out: dict = {}
+    for key in FAILURE_KEYS:
+        values = [b[key] for b in breakdowns if b[key] is not None]
+        out[key] = sum(values) / len(values) if values else None
+    out["episodes"] = breakdowns[0]["episodes"]
+    out["runs"] = len(breakdowns)
+    return out
+
+
+def format_failures(failures: dict) -> str:
+    """One line: how the episodes ended (percent of all episodes; mean over runs)."""
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{100 * v:.1f}%"
+
+    return (f"Ends: success {pct(failures['success'])}, Done off goal {pct(failures['done_not_goal'])} "
+            f"(target not in view {pct(failures['done_target_out_of_view'])}), "
+            f"timeout {pct(failures['timeout'])} (looping, < {LOOP_DISTINCT_STATES} states: "
+            f"{pct(failures['looping'])}); target seen in {pct(failures['failures_target_seen'])} of failures")
+
+
 def _cell(mean: float | None, std: float | None, percent: bool) -> str:
     if mean is None:
         return "-"
@@ -124,7 +224,9 @@ def _cell(mean: float | None, std: float | None, percent: bool) -> str:
 def format_table(aggregate: dict, title: str | None = None) -> str:
     """The paper's table: rows per room type then overall; ALL: SR, SPL; L_opt>=5: SR, SPL.
 
-    SR in percent with one decimal, SPL with three, the std over runs in parentheses.
+    SR in percent with one decimal, SPL with three, the std over runs in parentheses. When
+    ``aggregate`` has ``"failures"`` (:func:`aggregate_failures`), a line of
+    :func:`format_failures` follows.
     """
     header = ("Room type", "Episodes", "SR", "SPL", "SR", "SPL")
     rows = []
@@ -152,6 +254,8 @@ def format_table(aggregate: dict, title: str | None = None) -> str:
     out += [line(r) for r in rows[:-1]] + [rule, line(rows[-1])]
     out.append(f"SR in %, SPL in [0, 1]; (std over {runs} run{'s' if runs != 1 else ''}); "
                "Episodes: all (L_opt>=5)")
+    if aggregate.get("failures"):
+        out.append(format_failures(aggregate["failures"]))
     return "\n".join(out)
 
 
