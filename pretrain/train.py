@@ -45,11 +45,13 @@ from typing import Any
 
 import numpy as np
 
+from toolkit.acting import ACTING_MODES
 from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args
 from toolkit.errors import CrgnavError
 from toolkit.models.config import GRAPHS, PRECISIONS, VARIANTS
 
 TRAJECTORY_KINDS = ("expert", "random")  # pretrain.trajectories.TRAJECTORY_KINDS, without numpy-heavy import
+LOSSES = ("optimal-set", "expert")
 WARMUP_FRACTION = 0.03
 FINAL_LR_FRACTION = 0.05
 
@@ -82,14 +84,40 @@ class PretrainConfig:
     """layers of each attention module"""
     precision: str = field(default="auto", metadata={"choices": PRECISIONS})
     """matmul precision (auto: bf16 on CPUs with AMX)"""
+    goal_head: bool = True
+    """auxiliary goal-state head trained beside the action head (--no-goal-head: without)"""
+    target_token: bool = True
+    """F also carries the target node's graph token (--no-target-token: the paper's F)"""
+    action_feedback: bool = False
+    """F also carries whether the last action changed the view (AI2-THOR's lastActionSuccess)"""
+    gcn_order: int = 1
+    """graph convolution: 1 the paper's ReLU(A X W), 2 the authors' diffusion [X, AX, A^2 X] W"""
     trajectories: str = field(default="expert", metadata={"choices": TRAJECTORY_KINDS})
     """training trajectories: expert paths, or random walks labelled by the expert"""
-    episodes: int = 2000
+    episodes: int = 12000
     """training trajectories (episodes) drawn from the train scenes"""
     val_episodes: int = 200
     """validation trajectories (expert) drawn from the val scenes"""
-    epochs: int = 4
-    """passes over the training samples"""
+    epochs: int = 3
+    """passes over the expert samples (round 0)"""
+    loss: str = field(default="optimal-set", metadata={"choices": LOSSES})
+    """action loss: optimal-set (-log of the probability of all optimal actions) or expert
+    (cross-entropy on the expert's lowest-index optimal action)"""
+    goal_weight: float = 0.5
+    """weight of the goal head's binary cross-entropy (with --goal-head)"""
+    dagger: int = 0
+    """DAgger rounds after the expert round: roll out the policy, label with the expert, retrain"""
+    dagger_episodes: int = 4000
+    """train episodes rolled out per DAgger round"""
+    dagger_epochs: int = 1
+    """passes over the aggregated samples per DAgger round"""
+    dagger_beta: float = 0.5
+    """expert share of the actions in DAgger round r: beta ** r"""
+    acting: str = field(default="sample", metadata={"choices": ACTING_MODES})
+    """how the policy acts in DAgger rollouts and in the validation SR"""
+    val_sr: bool = True
+    """score the val split's fixed episodes after every epoch and keep best.pt by val SR
+    (--no-val-sr: by val action accuracy)"""
     batch_size: int = 64
     """samples per optimizer step"""
     lr: float = 3e-4
@@ -111,9 +139,15 @@ class PretrainConfig:
     RUNTIME_FIELDS = ("dataset", "out", "resume", "force", "threads")
 
     def validate(self) -> PretrainConfig:
-        for name in ("episodes", "val_episodes", "epochs", "batch_size"):
+        for name in ("episodes", "val_episodes", "epochs", "batch_size", "dagger_episodes", "dagger_epochs"):
             if getattr(self, name) < 1:
                 raise CrgnavError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.dagger < 0:
+            raise CrgnavError(f"--dagger must be >= 0, got {self.dagger}")
+        if not 0 <= self.dagger_beta <= 1:
+            raise CrgnavError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
+        if self.goal_weight < 0:
+            raise CrgnavError(f"--goal-weight must be >= 0, got {self.goal_weight}")
         if not self.lr > 0:
             raise CrgnavError(f"--lr must be positive, got {self.lr}")
         if self.grad_clip < 0:
@@ -126,7 +160,9 @@ class PretrainConfig:
         """The ModelConfig fields these options set (data dimensions come from the dataset)."""
         return {"variant": self.model, "crg": self.crg, "temporal": self.temporal, "spatial": self.spatial,
                 "region": self.region, "graph": self.graph, "seq_len": self.seq_len, "heads": self.heads,
-                "layers": self.layers, "precision": self.precision}
+                "layers": self.layers, "precision": self.precision, "goal_head": self.goal_head,
+                "target_token": self.target_token, "gcn_order": self.gcn_order,
+                "action_feedback": self.action_feedback}
 
 
 # ---------------------------------------------------------------------- CLI
@@ -175,35 +211,115 @@ def make_optimizer(params, lr: float, weight_decay: float):
     return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
 
 
-def batch_logits(model, dataset, windows: np.ndarray, targets: np.ndarray):
-    """Action logits (B, 6) for sample windows (B, L): gather, represent, head at the last step."""
+def batch_heads(model, dataset, windows: np.ndarray, targets: np.ndarray):
+    """(action logits (B, 6), goal logits (B,) or None) for sample windows (B, L): gather,
+    represent, both heads at the last step."""
     from toolkit.models.inputs import gather
 
-    obs = gather(dataset, windows, targets)  # (B, L, ...) frames
-    # A few smoke-preset detections have a NaN mean depth (an empty depth box); one NaN
-    # would poison every weight through the shared layers, so it reads as 0 ("unknown").
-    obs.nodes.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+    obs = gather(dataset, windows, targets)  # (B, L, ...) frames, checked finite
     rep = model.represent(obs)  # (B, 1, D)
-    return model.action_head(rep, obs.target)[:, -1]  # (B, 6)
+    logits = model.action_head(rep, obs.target)[:, -1]  # (B, 6)
+    goal = model.goal_logit(rep, obs.target)[:, -1] if model.config.goal_head else None
+    return logits, goal
 
 
-def validate(model, dataset, samples, batch_size: int) -> tuple[float, float]:
-    """(mean cross-entropy, accuracy) of ``model`` on ``samples``."""
-    import torch
+def batch_logits(model, dataset, windows: np.ndarray, targets: np.ndarray):
+    """Action logits (B, 6) for sample windows (B, L) (the behaviour-cloning agent's)."""
+    return batch_heads(model, dataset, windows, targets)[0]
+
+
+def action_loss(logits, optimal, labels, kind: str, reduction: str = "mean"):
+    """``optimal-set``: -log sum of the probabilities of every optimal action (``optimal``
+    (B, 6) bool), so ties are not broken arbitrarily; ``expert``: cross-entropy on the
+    expert's lowest-index action ``labels`` (B,)."""
     import torch.nn.functional as F
 
+    if kind == "expert":
+        return F.cross_entropy(logits, labels, reduction=reduction)
+    per = logits.logsumexp(-1) - logits.masked_fill(~optimal, float("-inf")).logsumexp(-1)
+    return per.mean() if reduction == "mean" else per.sum()
+
+
+def sample_targets(dataset, samples, sl=slice(None)):
+    """Per-sample supervision of ``samples[sl]``: labels (B,), optimal sets (B, 6), goal (B,)."""
+    import torch
+
+    from toolkit.offline.expert import optimal_action_sets
+
+    states, targets = samples.windows[sl, -1], samples.targets[sl]
+    return (torch.from_numpy(samples.labels[sl]),
+            torch.from_numpy(optimal_action_sets(dataset, states, targets)),
+            torch.from_numpy(dataset.goal[states, targets]))
+
+
+def sample_loss(model, dataset, samples, mb, cfg: PretrainConfig):
+    """(total loss, action loss) of the minibatch ``mb`` (indices into ``samples``)."""
+    import torch.nn.functional as F
+
+    logits, goal = batch_heads(model, dataset, samples.windows[mb], samples.targets[mb])
+    labels, optimal, is_goal = sample_targets(dataset, samples, mb)
+    loss = action_loss(logits, optimal, labels, cfg.loss)
+    total = loss
+    if goal is not None and cfg.goal_weight:
+        total = total + cfg.goal_weight * F.binary_cross_entropy_with_logits(goal, is_goal.float())
+    return total, loss
+
+
+# validation samples are grouped by what the agent can see: Done is the label; the target is
+# detected in the current frame (but not yet a goal); it is not detected (search)
+STATE_GROUPS = ("done", "target_in_view", "target_out_of_view")
+
+
+def validate(model, dataset, samples, batch_size: int, loss_kind: str = "expert") -> dict:
+    """Validation metrics of ``model`` on ``samples``: ``loss`` (the action loss), ``accuracy``
+    (argmax = the expert's action), ``set_accuracy`` (argmax is an optimal action), the set
+    accuracy per state group (``STATE_GROUPS``) and, with a goal head, ``goal_accuracy`` and
+    ``goal_recall`` (of the goal states)."""
+    import torch
+
     model.eval()
-    loss = torch.zeros(())
-    correct = torch.zeros((), dtype=torch.int64)
+    loss = 0.0
+    argmax, goal_pred = [], []
     with torch.inference_mode():
         for i in range(0, len(samples), 4 * batch_size):
             sl = slice(i, i + 4 * batch_size)
-            logits = batch_logits(model, dataset, samples.windows[sl], samples.targets[sl])
-            labels = torch.from_numpy(samples.labels[sl])
-            loss += F.cross_entropy(logits, labels, reduction="sum")
-            correct += (logits.argmax(-1) == labels).sum()
+            logits, goal = batch_heads(model, dataset, samples.windows[sl], samples.targets[sl])
+            labels, optimal, _ = sample_targets(dataset, samples, sl)
+            loss += float(action_loss(logits, optimal, labels, loss_kind, reduction="sum"))
+            argmax.append(logits.argmax(-1).numpy())
+            if goal is not None:
+                goal_pred.append((goal > 0).numpy())
     model.train()
-    return float(loss) / len(samples), int(correct) / len(samples)
+    from toolkit.constants import DONE
+    from toolkit.offline.expert import optimal_action_sets
+
+    pred = np.concatenate(argmax)
+    states, targets = samples.windows[:, -1], samples.targets
+    in_set = optimal_action_sets(dataset, states, targets)[np.arange(len(pred)), pred]
+    in_view = dataset.present[states, targets].astype(bool)
+    groups = {"done": samples.labels == DONE, "target_in_view": (samples.labels != DONE) & in_view,
+              "target_out_of_view": (samples.labels != DONE) & ~in_view}
+    out = {"loss": loss / len(samples), "accuracy": float((pred == samples.labels).mean()),
+           "set_accuracy": float(in_set.mean())}
+    for name, mask in groups.items():
+        out[f"set_accuracy_{name}"] = float(in_set[mask].mean()) if mask.any() else None
+    if goal_pred:
+        is_goal = dataset.goal[states, targets].astype(bool)
+        g = np.concatenate(goal_pred)
+        out["goal_accuracy"] = float((g == is_goal).mean())
+        out["goal_recall"] = float(g[is_goal].mean()) if is_goal.any() else None
+    return out
+
+
+def validation_sr(model, dataset, acting: str, seed: int) -> dict:
+    """SR and SPL of the behaviour-cloning agent on every fixed val episode."""
+    from pretrain.agent import BCAgent
+    from toolkit.evaluate import evaluate_agent
+
+    agent = BCAgent(model, dataset)
+    result = evaluate_agent(dataset, "val", agent, runs=1, seed=seed, acting=acting)
+    model.train()
+    return {"sr": result["overall"]["sr"], "spl": result["overall"]["spl"]}
 
 
 def _check_resume(ckpt: dict, cfg: PretrainConfig, model_cfg, dataset, path: Path) -> None:
@@ -240,16 +356,37 @@ def _tensorboard(out: Path):
 
 
 # ---------------------------------------------------------------------- the run
+def _round_plan(cfg: PretrainConfig) -> list[int]:
+    """The round of every epoch: round 0 (expert samples) for ``epochs``, then
+    ``dagger_epochs`` for each DAgger round."""
+    return [0] * cfg.epochs + [r for r in range(1, cfg.dagger + 1) for _ in range(cfg.dagger_epochs)]
+
+
+def _samples_state(samples) -> dict:
+    import torch
+
+    return {k: torch.from_numpy(getattr(samples, k)) for k in ("windows", "targets", "labels", "episode")}
+
+
+def _samples_from_state(state: dict):
+    from pretrain.trajectories import Samples
+
+    return Samples(**{k: v.numpy() for k, v in state.items()})
+
+
 def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None = None) -> dict:
     """Run (or resume) pretraining; returns the results dict also written to results.json.
 
-    ``stop_after=k`` stops after epoch k as if interrupted (no results.json): for tests of
-    ``--resume``.
+    Round 0 trains on the expert samples for ``epochs``; each DAgger round then rolls out the
+    current policy (:func:`pretrain.dagger.dagger_samples`), adds the labelled states to the
+    training set and trains ``dagger_epochs`` more on the aggregate, with a fresh warm-up +
+    cosine schedule. ``stop_after=k`` stops after (global) epoch k as if interrupted (no
+    results.json): for tests of ``--resume``.
     """
     import torch
-    import torch.nn.functional as F
     from tqdm.auto import tqdm
 
+    from pretrain.dagger import beta_for_round, concat_samples, dagger_samples
     from pretrain.trajectories import make_samples
     from toolkit.io import append_jsonl, ensure_writable_dir, load_torch, write_json
     from toolkit.models import ModelConfig, build_model
@@ -277,59 +414,88 @@ def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None 
 
     # DATA: trajectories regenerated from the seed (train and val scenes never mix)
     t0 = time.perf_counter()
-    train = make_samples(dataset, "train", cfg.episodes, cfg.seq_len, [cfg.seed, 0], cfg.trajectories)
+    expert = make_samples(dataset, "train", cfg.episodes, cfg.seq_len, [cfg.seed, 0], cfg.trajectories)
     val = make_samples(dataset, "val", cfg.val_episodes, cfg.seq_len, [cfg.seed, 1], "expert")
-    digest = f"{train.digest()}-{val.digest()}"
+    digest = f"{expert.digest()}-{val.digest()}"
     if ckpt is not None and ckpt.get("samples_digest") != digest:
         raise CrgnavError(f"cannot resume {last_path}: the regenerated samples differ from the run's "
                           "(the dataset's contents changed)")
-    print(f"samples: {len(train)} train ({cfg.episodes} {cfg.trajectories} trajectories), "
+    print(f"samples: {len(expert)} train ({cfg.episodes} {cfg.trajectories} trajectories), "
           f"{len(val)} val ({cfg.val_episodes} expert trajectories) in {time.perf_counter() - t0:.1f}s")
 
-    # MODEL, optimizer (extractor + action head; the policy is A3C's), schedule
+    # MODEL, optimizer (extractor + heads; the policy is A3C's)
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg, seed=cfg.seed)
     params = [p for n, p in model.named_parameters() if not n.startswith("policy_net.")]
     optimizer = make_optimizer(params, cfg.lr, cfg.weight_decay)
-    steps_per_epoch = math.ceil(len(train) / cfg.batch_size)
-    total_steps = steps_per_epoch * cfg.epochs
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps))
+    plan = _round_plan(cfg)
     history: list[dict] = []
     best: dict | None = None
     start_epoch = 0
+    dagger_state: dict | None = None  # the aggregated DAgger samples (rounds 1..collected)
+    collected = 0
+    scheduler_state = None
     if ckpt is not None:
         model.load_state_dict(ckpt["model_state"])
         optimizer.load_state_dict(ckpt["optimizer_state"])
-        scheduler.load_state_dict(ckpt["scheduler_state"])
+        scheduler_state = ckpt["scheduler_state"]
         torch.set_rng_state(ckpt["torch_rng_state"])
         history = list(ckpt["history"])
         best = ckpt.get("best")
         start_epoch = int(ckpt["epoch"])
+        dagger_state = ckpt.get("dagger_samples")
+        collected = int(ckpt.get("dagger_rounds_collected", 0))
         print(f"resuming {last_path} after epoch {start_epoch}")
     _write_jsonl(log_path, history)  # the log matches the checkpoint (drops rows of a lost epoch)
     writer = _tensorboard(out)
     model.train()
+    select = "val_sr" if cfg.val_sr else "val_accuracy"
 
     def save(path: Path, epoch: int, metrics: dict) -> None:
         save_checkpoint(path, "pretrain", model, dataset, epoch=epoch, metrics=metrics,
                         optimizer_state=optimizer.state_dict(), scheduler_state=scheduler.state_dict(),
                         torch_rng_state=torch.get_rng_state(), history=history, best=best,
-                        samples_digest=digest, pretrain_config=asdict(cfg))
+                        samples_digest=digest, pretrain_config=asdict(cfg),
+                        dagger_samples=dagger_state, dagger_rounds_collected=collected)
 
-    # TRAINING LOOP
-    b_labels_all = torch.from_numpy(train.labels)
-    for epoch in range(start_epoch, cfg.epochs):
+    # TRAINING LOOP: epochs grouped in rounds; each round has its own samples and schedule
+    train = expert if dagger_state is None else concat_samples(expert, _samples_from_state(dagger_state))
+    scheduler = None
+    for epoch in range(start_epoch, len(plan)):
+        rnd = plan[epoch]
+        first_of_round = epoch == 0 or plan[epoch - 1] != rnd
+        if rnd > collected:  # DAgger: the current policy's states, labelled by the expert
+            t_roll = time.perf_counter()
+            new = dagger_samples(model, dataset, cfg.dagger_episodes, cfg.seq_len,
+                                 beta_for_round(rnd, cfg.dagger_beta), [cfg.seed, 3, rnd], cfg.acting,
+                                 episode_offset=int(train.episode.max()) + 1)
+            train = concat_samples(train, new)
+            collected = rnd
+            dagger_state = _samples_state(concat_samples(_samples_from_state(dagger_state), new)
+                                          if dagger_state is not None else new)
+            print(f"DAgger round {rnd}: {len(new)} states from {cfg.dagger_episodes} rollouts "
+                  f"(beta {beta_for_round(rnd, cfg.dagger_beta):.3f}) in {time.perf_counter() - t_roll:.1f}s; "
+                  f"{len(train)} samples in all", flush=True)
+        steps_per_epoch = math.ceil(len(train) / cfg.batch_size)
+        if scheduler is None or first_of_round:
+            round_steps = steps_per_epoch * plan.count(rnd)
+            for group in optimizer.param_groups:
+                group["lr"] = cfg.lr
+            scheduler = torch.optim.lr_scheduler.LambdaLR(
+                optimizer, lambda s, n=round_steps: lr_factor(s, n))
+            if scheduler_state is not None and not first_of_round:
+                scheduler.load_state_dict(scheduler_state)
+            scheduler_state = None
         t_epoch = time.perf_counter()
         order = np.random.default_rng([cfg.seed, 2, epoch]).permutation(len(train))
         loss_sum = torch.zeros(())
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{len(plan)}", unit="batch",
                    disable=None if progress else True, leave=False)
         for step in bar:
             mb = order[step * cfg.batch_size : (step + 1) * cfg.batch_size]
-            logits = batch_logits(model, dataset, train.windows[mb], train.targets[mb])  # (B, 6)
-            loss = F.cross_entropy(logits, b_labels_all[mb])
+            total, loss = sample_loss(model, dataset, train, mb, cfg)
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            total.backward()
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True)
             optimizer.step()
@@ -339,23 +505,30 @@ def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None 
                 bar.set_postfix(loss=f"{loss.item():.3f}")
         bar.close()
         train_loss = float(loss_sum) / len(train)
-        val_loss, val_acc = validate(model, dataset, val, cfg.batch_size)
-        row = {"epoch": epoch + 1, "train_loss": round(train_loss, 5), "val_loss": round(val_loss, 5),
-               "val_accuracy": round(val_acc, 5), "lr": optimizer.param_groups[0]["lr"],
-               "seconds": round(time.perf_counter() - t_epoch, 2)}
+        metrics = validate(model, dataset, val, cfg.batch_size, cfg.loss)
+        row = {"epoch": epoch + 1, "round": rnd, "train_samples": len(train), "train_loss": round(train_loss, 5),
+               "val_loss": round(metrics.pop("loss"), 5), "val_accuracy": round(metrics.pop("accuracy"), 5)}
+        row.update({f"val_{k}": (None if v is None else round(v, 5)) for k, v in metrics.items()})
+        if cfg.val_sr:
+            sr = validation_sr(model, dataset, cfg.acting, cfg.seed)
+            row.update(val_sr=round(sr["sr"], 5), val_spl=round(sr["spl"], 5))
+        row.update(lr=optimizer.param_groups[0]["lr"], seconds=round(time.perf_counter() - t_epoch, 2))
         history.append(row)
-        if best is None or val_acc > best["val_accuracy"]:
+        if best is None or row[select] > best[select]:
             best = row
             save(best_path, epoch + 1, row)
         save(last_path, epoch + 1, row)
         append_jsonl(log_path, row)
         if writer is not None:
-            for key in ("train_loss", "val_loss", "val_accuracy", "lr"):
-                writer.add_scalar(key, row[key], epoch + 1)
+            for key, value in row.items():
+                if key.startswith(("train_loss", "val_")) and value is not None:
+                    writer.add_scalar(key, value, epoch + 1)
             writer.flush()
-        print(f"epoch {row['epoch']:>3}  train_loss {train_loss:.4f}  val_loss {val_loss:.4f}  "
-              f"val_acc {val_acc:.4f}  lr {row['lr']:.2e}  {row['seconds']:.1f}s", flush=True)
-        if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < cfg.epochs:
+        sr_text = f"  val_sr {row['val_sr']:.3f}" if cfg.val_sr else ""
+        print(f"epoch {row['epoch']:>3} (round {rnd})  train_loss {train_loss:.4f}  val_loss {row['val_loss']:.4f}  "
+              f"val_acc {row['val_accuracy']:.4f}  set_acc {row['val_set_accuracy']:.4f}{sr_text}  "
+              f"lr {row['lr']:.2e}  {row['seconds']:.1f}s", flush=True)
+        if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < len(plan):
             if writer is not None:
                 writer.close()
             return {"interrupted_after": epoch + 1, "history": history}
@@ -365,8 +538,10 @@ def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None 
     results = {
         "final": history[-1],
         "best": best,
+        "selected_by": select,
         "history": history,
         "train_samples": len(train),
+        "expert_samples": len(expert),
         "val_samples": len(val),
         "chance_accuracy": float(np.bincount(val.labels, minlength=6).max() / len(val)),
         "checkpoints": {"last": str(last_path), "best": str(best_path)},
@@ -380,12 +555,17 @@ def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None 
 
 
 def format_results(results: dict) -> str:
-    """A small table: every epoch, then the best."""
-    lines = [f"{'epoch':>5} {'train_loss':>10} {'val_loss':>9} {'val_acc':>8} {'lr':>9} {'sec':>6}"]
+    """A small table: every epoch, then the selected (best) one."""
+    lines = [f"{'epoch':>5} {'round':>5} {'train_loss':>10} {'val_loss':>9} {'val_acc':>8} {'set_acc':>8} "
+             f"{'val_sr':>7} {'lr':>9} {'sec':>6}"]
     for r in results["history"]:
-        lines.append(f"{r['epoch']:>5} {r['train_loss']:>10.4f} {r['val_loss']:>9.4f} "
-                     f"{r['val_accuracy']:>8.4f} {r['lr']:>9.2e} {r['seconds']:>6.1f}")
+        sr = "-" if r.get("val_sr") is None else f"{r['val_sr']:.3f}"
+        lines.append(f"{r['epoch']:>5} {r.get('round', 0):>5} {r['train_loss']:>10.4f} {r['val_loss']:>9.4f} "
+                     f"{r['val_accuracy']:>8.4f} {r.get('val_set_accuracy', float('nan')):>8.4f} {sr:>7} "
+                     f"{r['lr']:>9.2e} {r['seconds']:>6.1f}")
     b = results["best"]
-    lines.append(f"best: epoch {b['epoch']}, val accuracy {b['val_accuracy']:.4f} "
-                 f"(majority-class {results['chance_accuracy']:.3f}) -> {results['checkpoints']['best']}")
+    sr = "" if b.get("val_sr") is None else f", val SR {b['val_sr']:.3f}"
+    lines.append(f"best ({results.get('selected_by', 'val_accuracy')}): epoch {b['epoch']}, val accuracy "
+                 f"{b['val_accuracy']:.4f}{sr} (majority-class {results['chance_accuracy']:.3f}) "
+                 f"-> {results['checkpoints']['best']}")
     return "\n".join(lines)

@@ -47,9 +47,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from toolkit.acting import ACTING_MODES
 from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args
 from toolkit.errors import CrgnavError
 from toolkit.io import write_json
+from toolkit.models.config import VARIANTS
 
 
 def _help(text: str, **kw: Any) -> Any:
@@ -64,7 +66,7 @@ class FinetuneConfig:
     out: str = _help("output folder: log.jsonl, best.pt, last.pt", default="runs/finetune")
     init: str | None = _help("pretrained checkpoint (toolkit pretrain): its extractor and model "
                              "config are used; without it the model starts from scratch", default=None)
-    model: str | None = _help("architecture without --init: crg-tsr (default) or baseline", default=None)
+    model: str | None = _help("architecture without --init: crg-tsr (default), baseline or detection", default=None)
     no_crg: bool = _help("ablation: identity adjacency instead of the learned relation graph", default=False)
     no_temporal: bool = _help("ablation: no temporal attention", default=False)
     no_spatial: bool = _help("ablation: no spatial attention", default=False)
@@ -88,6 +90,12 @@ class FinetuneConfig:
     tau: float = _help("GAE lambda (1.0: n-step returns minus the value)", default=1.0)
     entropy_beta: float = _help("entropy bonus weight", default=0.01)
     value_coef: float = _help("value loss weight", default=0.5)
+    freeze_extractor: bool = _help("train only the policy (LSTM, actor, critic): the extractor and the "
+                                   "pretraining heads keep their --init weights, and the update skips "
+                                   "the extractor's backward", default=False)
+    value_warmup: int = _help("each worker's first N updates train the critic alone (the policy loss is "
+                              "off), so the first policy gradients use a critic that has seen returns",
+                              default=0)
     max_grad_norm: float = _help("clip each update's gradient norm to this", default=50.0)
     extractor_chunk: int = _help("windows per chunk of the update's extractor backward: its activations "
                                  "are held for this many windows at a time (peak memory), the gradient "
@@ -101,6 +109,8 @@ class FinetuneConfig:
     eval_every: int = _help("validate on the fixed val episodes every this many episodes",
                             default=200)
     eval_episodes: int | None = _help("validate on only the first K val episodes", default=None)
+    acting: str = _help("how the agent acts in validation: sample (from the policy, as it is scored "
+                        "by default) or greedy", default="sample")
     log_every: int = _help("write a train line to log.jsonl every this many episodes", default=10)
     seed: int = _help("seed of the model initialization and of the workers' episodes", default=0)
     resume: bool = _help("continue the run in --out from its last.pt", default=False)
@@ -120,8 +130,14 @@ class FinetuneConfig:
         for name in ("precision", "act_precision"):
             if getattr(self, name) not in ("fp32", "bf16", "auto"):
                 problems.append(f"--{name.replace('_', '-')} must be fp32, bf16 or auto, got {getattr(self, name)!r}")
-        if self.model is not None and self.model not in ("crg-tsr", "baseline"):
-            problems.append(f"--model must be crg-tsr or baseline, got {self.model!r}")
+        if self.model is not None and self.model not in VARIANTS:
+            problems.append(f"--model must be one of {', '.join(VARIANTS)}, got {self.model!r}")
+        if self.acting not in ACTING_MODES:
+            problems.append(f"--acting must be one of {', '.join(ACTING_MODES)}, got {self.acting!r}")
+        if self.value_warmup < 0:
+            problems.append(f"--value-warmup must be >= 0, got {self.value_warmup}")
+        if self.freeze_extractor and not self.init and not self.resume:
+            problems.append("--freeze-extractor keeps the --init weights: it needs --init")
         if problems:
             raise CrgnavError("; ".join(problems))
         return self
@@ -163,7 +179,7 @@ def model_from_pretrain(path: str, dataset, arch: dict[str, Any], seed: int):
     ``model.bc_head.<k>``, each loaded with ``strict=True``. Any mismatch is a CrgnavError.
     """
     from toolkit.models import ModelConfig, build_model
-    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.models.checkpoint import check_compatible, load_checkpoint
 
     ckpt = load_checkpoint(path)
     if ckpt.get("kind") != "pretrain":
@@ -175,14 +191,11 @@ def model_from_pretrain(path: str, dataset, arch: dict[str, Any], seed: int):
         pairs = ", ".join(f"{k}={have!r} (asked {want!r})" for k, (have, want) in wrong.items())
         raise CrgnavError(f"--init {path} holds a different architecture: {pairs}; "
                           f"drop the model switches or pick a matching checkpoint")
-    _check_data_dims(cfg, dataset, path)
-    fingerprint = ckpt.get("dataset_fingerprint")
-    if fingerprint is not None and fingerprint != dataset.fingerprint:
-        raise CrgnavError(f"--init {path} was pretrained on a dataset built with config {fingerprint}, "
-                          f"but {dataset.path} was built with {dataset.fingerprint}")
+    check_compatible(ckpt, dataset, f"--init {path}")  # the same observations; the rooms may differ
     model = build_model(cfg, seed=seed)
     state = ckpt["model_state"]
-    for module_name in ("extractor", "bc_head"):
+    modules = ("extractor", "bc_head", "goal_head") if cfg.goal_head else ("extractor", "bc_head")
+    for module_name in modules:
         prefix = module_name + "."
         sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
         if not sub:
@@ -193,13 +206,6 @@ def model_from_pretrain(path: str, dataset, arch: dict[str, Any], seed: int):
             detail = " ".join(str(exc).split())[:240]
             raise CrgnavError(f"--init {path}: its {module_name} does not fit the model ({detail})") from None
     return model
-
-
-def _check_data_dims(cfg, dataset, path) -> None:
-    c, h, w = dataset.feature_shape
-    if (cfg.feature_channels, *cfg.feature_hw) != (c, h, w) or cfg.appearance_dim != dataset.appearance_dim:
-        raise CrgnavError(f"{path} expects features {(cfg.feature_channels, *cfg.feature_hw)} and appearance "
-                          f"{cfg.appearance_dim}, but {dataset.path} has {(c, h, w)} and {dataset.appearance_dim}")
 
 
 # ---------------------------------------------------------------------- logging
@@ -313,10 +319,10 @@ class Trainer:
         optimizer_state = None
         if cfg.resume:
             ckpt = load_checkpoint(self.last_path, kind="finetune")
-            if ckpt.get("dataset_fingerprint") != ds.fingerprint:
-                raise CrgnavError(f"{self.last_path} was trained on a dataset built with config "
+            if ckpt.get("dataset_fingerprint") != ds.fingerprint:  # resuming: the same dataset, not just alike
+                raise CrgnavError(f"cannot resume {self.last_path}: it was trained on a dataset built with config "
                                   f"{ckpt.get('dataset_fingerprint')}, but {ds.path} was built with {ds.fingerprint}")
-            model = model_from_checkpoint(ckpt, ds)
+            model = model_from_checkpoint(ckpt, ds, source=self.last_path)
             self.counters = {k: int(ckpt.get(k, 0)) for k in self.counters}
             self.best_sr = ckpt.get("best_val_sr")
             self.init_val = ckpt.get("init_val")
@@ -349,7 +355,7 @@ class Trainer:
         self.val_model.load_state_dict(self.eval_model.state_dict())
         agent = A3CAgent(self.val_model, self.dataset)
         res = evaluate_agent(self.dataset, "val", agent, runs=1, seed=self.cfg.seed,
-                             episodes_limit=self.cfg.eval_episodes)
+                             episodes_limit=self.cfg.eval_episodes, acting=self.cfg.acting)
         overall = {k: res["overall"][k] for k in ("sr", "spl", "sr_l5", "spl_l5")}
         sr = overall["sr"] or 0.0
         improved = self.best_sr is None or sr > self.best_sr
@@ -417,7 +423,7 @@ def _bc_val_sr(trainer: Trainer) -> float | None:
     try:
         agent = checkpoint_agent(trainer.cfg.init, trainer.dataset, trainer.cfg.seed)
         res = evaluate_agent(trainer.dataset, "val", agent, runs=1, seed=trainer.cfg.seed,
-                             episodes_limit=trainer.cfg.eval_episodes)
+                             episodes_limit=trainer.cfg.eval_episodes, acting=trainer.cfg.acting)
     except CrgnavError as exc:
         print(f"note: not scoring the --init agent ({exc})", file=sys.stderr)
         return None

@@ -105,9 +105,13 @@ class LocalModels:
     (NavModel reads its precision from ``config`` at every call), so no second set of weights.
     """
 
-    def __init__(self, config: ModelConfig, precision: str, act_precision: str) -> None:
+    def __init__(self, config: ModelConfig, precision: str, act_precision: str, freeze: bool = False) -> None:
         self.train = worker_model(config, precision)
         self.flat = FlatParameters(self.train)
+        if freeze:  # only policy_net learns; the others' gradient views stay zero
+            for name, p in self.train.named_parameters():
+                if not name.startswith("policy_net."):
+                    p.requires_grad_(False)
         self.train.policy_net.lstm.grad_in_place = True  # into the flat gradient, no temporaries
         self.act = self.train
         if act_precision != precision:
@@ -335,7 +339,7 @@ def _losses(logits: Tensor, values: Tensor, mask: Tensor, rollouts: list[Rollout
 
 
 def chunked_backward(model: NavModel, dataset, rollouts: list[Rollout], cfg: FinetuneConfig,
-                     policy_model: NavModel | None = None) -> LossTerms:
+                     policy_model: NavModel | None = None, value_only: bool = False) -> LossTerms:
     """The A3C loss and its gradients (accumulated into ``model``) with the extractor's
     activations held for ``cfg.extractor_chunk`` windows at a time, not all W.
 
@@ -350,6 +354,10 @@ def chunked_backward(model: NavModel, dataset, rollouts: list[Rollout], cfg: Fin
     (oneDNN) LSTM pass over rollouts of ever-changing (S, T) shapes builds new kernels for
     every shape, 100+ MB per worker and still growing after dozens of updates; the
     extractor's chunks keep a few fixed shapes, so they stay in bf16.
+
+    A frozen extractor (``--freeze-extractor``: its parameters do not require gradients) skips
+    the extractor backward altogether. ``value_only`` (the value warm-up) backpropagates the
+    critic's loss alone.
     """
     windows, targets = _packed_windows(rollouts)
     if any(r.reps is None for r in rollouts):
@@ -357,9 +365,12 @@ def chunked_backward(model: NavModel, dataset, rollouts: list[Rollout], cfg: Fin
             rep = model.represent(gather(dataset, windows, targets))[:, 0]
     else:
         rep = torch.cat([r.reps for r in rollouts])
-    rep = rep.detach().requires_grad_()
+    frozen = not any(p.requires_grad for p in model.extractor.parameters())
+    rep = rep.detach().requires_grad_(not frozen)
     loss = _losses(*policy_pass(policy_model or model, rollouts, rep), rollouts, cfg)
-    loss.total.backward()
+    (cfg.value_coef * loss.value if value_only else loss.total).backward()
+    if frozen or rep.grad is None:
+        return loss
     grad, chunk = rep.grad, max(int(cfg.extractor_chunk), 1)
     for i in range(0, len(windows), chunk):
         part = model.represent(gather(dataset, windows[i : i + chunk], targets[i : i + chunk]))[:, 0]
@@ -391,10 +402,11 @@ def hand_off_gradients(local: LocalModels, optimizer: SharedAdam, max_grad_norm:
 
 
 def update(local: LocalModels, optimizer: SharedAdam, dataset, rollouts: list[Rollout],
-           cfg: FinetuneConfig) -> dict[str, float]:
-    """Steps 3-5: batched recompute with the chunked backward, explicit hand-off, shared Adam step."""
+           cfg: FinetuneConfig, value_only: bool = False) -> dict[str, float]:
+    """Steps 3-5: batched recompute with the chunked backward, explicit hand-off, shared Adam
+    step. ``value_only``: the critic's loss alone (the value warm-up)."""
     local.flat.zero_grad()
-    loss = chunked_backward(local.train, dataset, rollouts, cfg, policy_model=local.act)
+    loss = chunked_backward(local.train, dataset, rollouts, cfg, policy_model=local.act, value_only=value_only)
     norm = hand_off_gradients(local, optimizer, cfg.max_grad_norm)
     return {"loss": loss.total.item(), "policy_loss": loss.policy.item(), "value_loss": loss.value.item(),
             "entropy": loss.entropy.item(), "grad_norm": norm, "steps": sum(r.num_steps for r in rollouts),
@@ -471,7 +483,7 @@ def worker_main(rank: int, cfg: FinetuneConfig, model_config: ModelConfig, datas
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     torch.set_num_threads(1)
     try:
-        local = LocalModels(model_config, cfg.precision, cfg.act_precision)
+        local = LocalModels(model_config, cfg.precision, cfg.act_precision, freeze=cfg.freeze_extractor)
         if local.flat.data.numel() != optimizer.flat.numel():
             raise RuntimeError(f"the shared model has {optimizer.flat.numel()} parameters, "
                                f"the worker's {local.flat.data.numel()}")
@@ -487,7 +499,7 @@ def worker_main(rank: int, cfg: FinetuneConfig, model_config: ModelConfig, datas
         while not stop.is_set() and not progress.reached(*budget):
             local.sync(optimizer.flat.detach())
             rollouts, episodes = actor.rollout(cfg.num_steps, halt)
-            stats = update(local, optimizer, dataset, rollouts, cfg)
+            stats = update(local, optimizer, dataset, rollouts, cfg, value_only=updates < cfg.value_warmup)
             del rollouts
             _release_free_memory()
             updates += 1

@@ -112,8 +112,11 @@ def test_run_writes_log_checkpoints_and_results(run_dir):
     assert [r["epoch"] for r in log] == [1, 2]
     assert set(log[0]) >= {"epoch", "train_loss", "val_loss", "val_accuracy", "lr", "seconds"}
     assert log[1]["lr"] < log[0]["lr"]  # decaying
+    assert {"val_set_accuracy", "val_set_accuracy_done", "val_set_accuracy_target_in_view",
+            "val_set_accuracy_target_out_of_view", "val_goal_accuracy", "val_sr", "round"} <= set(log[0])
     saved = json.loads((out / "results.json").read_text())
-    assert saved["final"] == log[-1] and saved["best"]["val_accuracy"] == max(r["val_accuracy"] for r in log)
+    assert saved["selected_by"] == "val_sr"
+    assert saved["final"] == log[-1] and saved["best"]["val_sr"] == max(r["val_sr"] for r in log)
     for name in ("last.pt", "best.pt"):
         ckpt = load_torch(out / name)  # weights_only=True
         assert ckpt["kind"] == "pretrain" and ckpt["pretrain_config"]["seq_len"] == 2
@@ -126,7 +129,7 @@ def test_checkpoint_round_trip(run_dir, synthetic, tmp_path):
     ckpt = load_checkpoint(out / "last.pt", kind="pretrain")
     model = model_from_checkpoint(ckpt, synthetic)
     val = make_samples(synthetic, "val", 6, 2, [0, 1])  # the run's validation samples
-    _, acc = validate(model, synthetic, val, 16)
+    acc = validate(model, synthetic, val, 16)["accuracy"]
     assert acc == pytest.approx(results["final"]["val_accuracy"], abs=1e-5)
     save_checkpoint(tmp_path / "again.pt", "pretrain", model, synthetic)
     again = model_from_checkpoint(load_checkpoint(tmp_path / "again.pt"), synthetic).eval()
@@ -206,6 +209,6 @@ def test_cli_end_to_end_on_smoke(smoke_dataset, tmp_path, capsys):
     assert main(["pretrain", "--dataset", str(smoke_dataset), "--out", str(out), "--episodes", "20",
                  "--val-episodes", "10", "--epochs", "1", *TINY]) == 0
     printed = capsys.readouterr().out
-    assert "best: epoch 1" in printed and (out / "best.pt").exists()
+    assert "best (val_sr): epoch 1" in printed and (out / "best.pt").exists()
     assert main(["evaluate", "--dataset", str(smoke_dataset), "--split", "val", "--agent",
                  str(out / "best.pt"), "--episodes-limit", "10"]) == 0

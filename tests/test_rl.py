@@ -266,6 +266,29 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
     assert optimizer.flat.grad is None
 
 
+@pytest.mark.parametrize("value_only", [False, True])
+def test_frozen_extractor_and_value_warmup_train_only_their_part(ds, value_only):
+    cfg = ModelConfig.for_dataset(ds, **SMALL)
+    shared = build_model(cfg, seed=0)
+    before = {k: v.clone() for k, v in shared.state_dict().items()}
+    optimizer = SharedAdam(FlatParameters(shared, share=True), lr=1e-3).share_memory()
+    local = LocalModels(cfg, "fp32", "fp32", freeze=True)
+    actor = _actor(local.act, ds, seed=3, envs=2)
+    for _ in range(2):
+        local.sync(optimizer.flat.detach())
+        rollouts, _ = actor.rollout(5)
+        update(local, optimizer, ds, rollouts, FinetuneConfig(dataset="x"), value_only=value_only)
+    after = shared.state_dict()
+    for k, v in before.items():
+        trained = k.startswith("policy_net.") and not (value_only and k.startswith("policy_net.actor."))
+        assert torch.equal(v, after[k]) != trained, k
+
+
+def test_freeze_needs_init():
+    with pytest.raises(CrgnavError, match="--freeze-extractor"):
+        FinetuneConfig(dataset="x", freeze_extractor=True).validate()
+
+
 # ---------------------------------------------------------------------- --init
 @pytest.fixture(scope="module")
 def pretrained(ds, tmp_path_factory) -> Path:
@@ -279,8 +302,9 @@ def test_init_loads_extractor_strictly(ds, pretrained):
     state = load_checkpoint(pretrained)["model_state"]
     assert model.config.seq_len == 2  # the architecture is the checkpoint's
     for name, value in model.state_dict().items():
-        if name.startswith(("extractor.", "bc_head.")):
+        if name.startswith(("extractor.", "bc_head.", "goal_head.")):
             assert torch.equal(value, state[name]), name
+    assert any(k.startswith("goal_head.") for k in state)  # the goal head comes along
     assert not torch.equal(model.policy_net.actor.weight, state["policy_net.actor.weight"])
 
 

@@ -13,9 +13,12 @@ from typing import Any
 
 from toolkit.errors import CrgnavError
 
-VARIANTS: tuple[str, ...] = ("crg-tsr", "baseline")
+VARIANTS: tuple[str, ...] = ("crg-tsr", "baseline", "detection")
 GRAPHS: tuple[str, ...] = ("crg", "distance", "attention", "recurrent")
 PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
+# Switches added after checkpoints were first written: an older checkpoint's config has no
+# key for them and was built without them.
+LEGACY_DEFAULTS: dict[str, Any] = {"goal_head": False, "target_token": False, "action_feedback": False}
 
 
 @dataclass(frozen=True)
@@ -24,7 +27,10 @@ class ModelConfig:
 
     variant: str = "crg-tsr"
     """"crg-tsr", or "baseline": the paper's vanilla Baseline (detection node features and the
-    globally pooled backbone map, concatenated, one linear + ReLU, straight into the LSTM)."""
+    globally pooled backbone map, concatenated, one linear + ReLU, straight into the LSTM);
+    "detection": a reference that is not in the paper, a 2-layer MLP on the current frame's
+    raw detection rows (box, confidence, label, depth, target indicator; no appearance, no
+    backbone map), the floor CRG-TSR has to beat."""
     crg: bool = True
     """Learned category relation graph. Off: identity adjacency (no mixing between category
     nodes anywhere: GCN, ReLU(A F_a) and the SDGCN layers become per-node)."""
@@ -72,7 +78,21 @@ class ModelConfig:
     actor starts near zero, so A3C starts from the behaviour-cloning policy instead of
     throwing it away; the paper transfers the extractor only (False)."""
     bc_hidden: int = 256
-    """Hidden width of the pretraining action head."""
+    """Hidden width of the pretraining action head (and of the goal head)."""
+    goal_head: bool = True
+    """An auxiliary head on [F, target embedding] that predicts whether the current state is a
+    goal for the target (Done succeeds here), trained with a binary cross-entropy beside the
+    action loss. Not in the paper: its behaviour-cloning agents ended a third of their
+    episodes with Done where the target was not even in view (docs/results.md)."""
+    action_feedback: bool = False
+    """F also carries whether the last action changed the view (an embedding of
+    ``Observations.stalled`` at the current frame: AI2-THOR's lastActionSuccess, which a real
+    agent has). Not in the paper: nothing in its observation says a move was blocked."""
+    target_token: bool = True
+    """F also carries the target category's own graph token ([ReLU(A F_a), F_r, H^S] of the
+    target node), concatenated to the region output. Not in the paper, whose F is the region
+    output alone: there the target's detection reaches the policy only through the image
+    tokens' cross-attention (docs/design.md has the measured effect)."""
     baseline_dim: int = 512
     """Representation width of the Baseline."""
     precision: str = "auto"
@@ -107,6 +127,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         names = {f.name for f in dataclasses.fields(cls)}
+        d = {**LEGACY_DEFAULTS, **d}  # checkpoints written before a switch existed
         unknown = sorted(set(d) - names)
         if unknown:
             raise CrgnavError(f"unknown model config keys: {', '.join(unknown)}")

@@ -14,6 +14,8 @@ Where the paper is silent or the brief deviates (all documented in ``ModelConfig
 - temporal=False passes the graph sequence straight to the spatial module (keys/values are
   the raw Z_{t-L+1..t}); with spatial=False too, only the current Z_t is used.
 - crg=False: identity adjacency, no mixing between category nodes anywhere.
+- ``target_token``: F also carries the target node's graph token; ``goal_head``: an auxiliary
+  goal-state logit on [F, target embedding] (both not in the paper; ``ModelConfig``).
 - Frames with ``valid=False`` are masked out of X and out of every attention over time; the
   current frame is always attended to.
 """
@@ -245,6 +247,8 @@ class CRGTSR(nn.Module):
             self.rep_dim = cfg.num_tokens * d
         else:
             self.rep_dim = N * d + cfg.feature_channels
+        if cfg.target_token:
+            self.rep_dim += d
 
     def forward(self, obs: Observations, return_maps: bool = False) -> tuple[Tensor, dict[str, Tensor]]:
         cfg, length, d = self.cfg, self.cfg.seq_len, self.cfg.d_model
@@ -285,10 +289,12 @@ class CRGTSR(nn.Module):
         fa = fa if adj_cur is None else adj_cur @ fa
         tokens = self.token_mlp(torch.cat([F.relu(fa), x_cur[..., :8], hs], -1))  # (B, T, N, d)
 
+        # the target node's own token, a direct path from its detection to F (target_token)
+        extra = [_target_rows(tokens, obs.target)] if cfg.target_token else []
         feats = obs.features[:, length - 1 :]  # (B, T, C, h, w), the current frames
         if not cfg.region:
             pooled = feats.mean((-1, -2))  # (B, T, C)
-            return torch.cat([tokens.flatten(2), pooled], -1), maps
+            return torch.cat([tokens.flatten(2), pooled, *extra], -1), maps
 
         # region attention: image tokens query the graph tokens
         img = self.input_proj(feats.flatten(3).transpose(-1, -2).reshape(b * t, cfg.num_tokens, -1))
@@ -299,7 +305,31 @@ class CRGTSR(nn.Module):
         if return_maps:
             maps["region_self"] = ws.view(b, t, cfg.heads, cfg.num_tokens, cfg.num_tokens)
             maps["region"] = wc.view(b, t, cfg.heads, cfg.num_tokens, N)
-        return img.reshape(b, t, cfg.num_tokens * d), maps
+        return torch.cat([img.reshape(b, t, cfg.num_tokens * d), *extra], -1), maps
+
+
+def _target_rows(x: Tensor, target: Tensor) -> Tensor:
+    """x (B, T, N, d) -> (B, T, d): each row's target-category node."""
+    b, t, _, d = x.shape
+    return x.gather(2, target.view(b, 1, 1, 1).expand(b, t, 1, d)).squeeze(2)
+
+
+class DetectionExtractor(nn.Module):
+    """A reference outside the paper: a 2-layer MLP on the current frame's raw detection rows
+    (box, confidence, label, depth, target indicator per category), no appearance and no
+    backbone map. It reads only the last frame of each window."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        width = cfg.bc_hidden
+        self.mlp = nn.Sequential(nn.Linear(N * 8, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU())
+        self.rep_dim = width
+
+    def forward(self, obs: Observations, return_maps: bool = False) -> tuple[Tensor, dict[str, Tensor]]:
+        _check_obs(obs, self.cfg)
+        x = node_features(obs)[:, self.cfg.seq_len - 1 :, :, :8].flatten(2)  # (B, T, N * 8)
+        return self.mlp(x), {}
 
 
 class BaselineExtractor(nn.Module):
@@ -334,6 +364,21 @@ class BCHead(nn.Module):
 
     def forward(self, rep: Tensor, target: Tensor) -> Tensor:
         return self.mlp(torch.cat([rep, _per_step(self.target_embedding, target, rep.shape[1])], -1))
+
+
+class GoalHead(nn.Module):
+    """Auxiliary goal detector: MLP on [F, target embedding] -> one logit, "Done would succeed
+    here" (``ModelConfig.goal_head``; trained against ``dataset.goal[state, target]``)."""
+
+    def __init__(self, rep_dim: int, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.target_embedding = nn.Embedding(N, cfg.target_embed)
+        self.mlp = nn.Sequential(nn.Linear(rep_dim + cfg.target_embed, cfg.bc_hidden), nn.ReLU(),
+                                 nn.Linear(cfg.bc_hidden, 1))
+
+    def forward(self, rep: Tensor, target: Tensor) -> Tensor:
+        x = torch.cat([rep, _per_step(self.target_embedding, target, rep.shape[1])], -1)
+        return self.mlp(x).squeeze(-1)
 
 
 def _per_step(embedding: nn.Embedding, target: Tensor, steps: int) -> Tensor:
@@ -375,15 +420,21 @@ def cpu_has_amx_bf16() -> bool:
 
 
 class NavModel(nn.Module):
-    """extractor (-> F) + bc_head (pretraining) + policy_net (A3C)."""
+    """extractor (-> F) + bc_head (pretraining) + goal_head (auxiliary) + policy_net (A3C)."""
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         config.validate()
         self.config = config
-        self.extractor = BaselineExtractor(config) if config.variant == "baseline" else CRGTSR(config)
+        extractors = {"crg-tsr": CRGTSR, "baseline": BaselineExtractor, "detection": DetectionExtractor}
+        self.extractor = extractors[config.variant](config)
         self.rep_dim: int = self.extractor.rep_dim
+        if config.action_feedback:
+            self.feedback_embedding = nn.Embedding(2, config.action_embed)  # 0 changed, 1 stalled
+            self.rep_dim += config.action_embed
         self.bc_head = BCHead(self.rep_dim, config)
+        if config.goal_head:
+            self.goal_head = GoalHead(self.rep_dim, config)
         self.policy_net = PolicyNet(self.rep_dim, config)
 
     def uses_bf16(self, device_type: str) -> bool:
@@ -411,6 +462,10 @@ class NavModel(nn.Module):
         with self._precision(obs.nodes.device):
             rep, maps = self.extractor(obs, return_maps)
         rep = rep.float()
+        if self.config.action_feedback:
+            stalled = obs.stalled if obs.stalled is not None else torch.zeros_like(obs.valid)
+            current = stalled[:, self.config.seq_len - 1 :].long()  # (B, T)
+            rep = torch.cat([rep, self.feedback_embedding(current)], -1)
         maps = {k: v.float() for k, v in maps.items()}
         return (rep, maps) if return_maps else rep
 
@@ -439,6 +494,13 @@ class NavModel(nn.Module):
         """Pretraining logits (B, T, 6) from F and the target category."""
         with self._precision(rep.device):
             return self.bc_head(rep, target).float()
+
+    def goal_logit(self, rep: Tensor, target: Tensor) -> Tensor:
+        """Goal-state logits (B, T) from F and the target category (``config.goal_head``)."""
+        if not self.config.goal_head:
+            raise CrgnavError("this model has no goal head (goal_head=False)")
+        with self._precision(rep.device):
+            return self.goal_head(rep, target).float()
 
     def forward(self, obs: Observations, prev_action: Tensor, state: tuple[Tensor, Tensor] | None = None):
         """represent + policy in one call."""

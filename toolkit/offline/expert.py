@@ -41,3 +41,19 @@ def optimal_actions(dataset, states: np.ndarray, targets: np.ndarray) -> np.ndar
         i = int(np.flatnonzero(bad)[0])
         raise CrgnavError(f"no movement action decreases the distance at state {int(states[i])}")
     return np.where(at_goal, DONE, actions).astype(np.int64)
+
+
+def optimal_action_sets(dataset, states: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """(B, 6) bool: every optimal action at ``states`` for ``targets``: Done alone at a goal
+    state, else every movement action that decreases ``distance`` by one (the expert of
+    :func:`optimal_actions` plays the lowest-index one). No row is empty for a reachable
+    target on a consistent dataset; an unreachable one gives an all-False row."""
+    states = np.asarray(states, dtype=np.int64).reshape(-1)
+    targets = np.broadcast_to(np.asarray(targets, dtype=np.int64), states.shape)
+    d = dataset.distance[states, targets].astype(np.int64)
+    at_goal = dataset.goal[states, targets]
+    nd = dataset.distance[dataset.transitions[states, :NUM_MOVEMENT_ACTIONS], targets[:, None]]
+    out = np.zeros((len(states), NUM_MOVEMENT_ACTIONS + 1), bool)
+    out[:, :NUM_MOVEMENT_ACTIONS] = (nd == (d - 1)[:, None]) & (nd >= 1) & ~at_goal[:, None]
+    out[:, DONE] = at_goal
+    return out
