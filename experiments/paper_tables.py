@@ -40,26 +40,30 @@ from toolkit.errors import CrgnavError
 from toolkit.io import append_jsonl, atomic_path, write_json
 from toolkit.metrics import aggregate_runs
 
-# Budgets. "cpu": what docs/results.md was measured with on 2 cores (about 41 minutes per seed);
-# "paper": the paper's scale, for a GPU cluster and days; "tiny": a check that the campaign runs.
+# Budgets. "cpu": what docs/results.md was measured with on 2 cores (the recipe of
+# docs/design.md, "Training": 12,000 expert trajectories, 3 epochs, 3 DAgger rounds; A3C on the
+# policy alone); "paper": the paper's scale, for a GPU cluster and days; "tiny": a check that
+# the campaign runs.
 BUDGETS = {
-    "tiny": {"pretrain": ["--episodes", "40", "--epochs", "1", "--val-episodes", "20"],
-             "finetune_steps": 400, "eval_every": 20, "eval_episodes": 16},
-    "cpu": {"pretrain": ["--episodes", "2000", "--epochs", "3"],
-            "finetune_steps": 24000, "eval_every": 200, "eval_episodes": 96},
-    "paper": {"pretrain": ["--episodes", "20000", "--epochs", "8"],
-              "finetune_steps": 20_000_000, "eval_every": 10000, "eval_episodes": 0},
+    "tiny": {"pretrain": ["--episodes", "40", "--epochs", "1", "--val-episodes", "20", "--dagger", "1",
+                          "--dagger-episodes", "20"],
+             "finetune_steps": 400, "eval_every": 20, "eval_episodes": 16, "eval_runs": 2},
+    "cpu": {"pretrain": ["--episodes", "12000", "--epochs", "3", "--dagger", "3"],
+            "finetune_steps": 40000, "eval_every": 1000, "eval_episodes": 0, "eval_runs": 3},
+    "paper": {"pretrain": ["--episodes", "20000", "--epochs", "3", "--dagger", "6", "--dagger-episodes", "8000"],
+              "finetune_steps": 20_000_000, "eval_every": 10000, "eval_episodes": 0, "eval_runs": 3},
 }
-FINETUNE_LR_PRETRAINED = "1e-5"  # measured: 1e-4 erases the behaviour-cloning policy (toolkit/quickstart.py)
-FINETUNE_LR_SCRATCH = "1e-4"  # the paper's
-# docs/results.md ran A3C with 4 environments per worker (toolkit finetune's default then, now
-# 8); the learning rates above were chosen there, so the campaign keeps it for reproducibility
-ENVS_PER_WORKER = "4"
+# A3C from a pre-trained model trains the policy alone (the extractor and the behaviour-cloning
+# head stay as pre-trained), at the paper's learning rate after a 10-update value warm-up;
+# from scratch everything trains at the paper's 1e-4 (docs/design.md, "A3C after imitation")
+FINETUNE_PRETRAINED = ["--freeze-extractor", "--value-warmup", "10", "--lr", "1e-4"]
+FINETUNE_SCRATCH = ["--lr", "1e-4"]
 
 # pretraining jobs: key -> toolkit pretrain switches
 PRETRAIN: dict[str, list[str]] = {
     "full": [],
     "baseline": ["--model", "baseline"],
+    "detection": ["--model", "detection"],
     "none": ["--no-crg", "--no-temporal", "--no-spatial", "--no-region"],
     "crg-only": ["--no-temporal", "--no-spatial", "--no-region"],
     "tsr-only": ["--no-crg"],
@@ -99,6 +103,7 @@ PAPER_BASELINE = "66.2 / 0.352"  # the Baseline (also Table 3's row without any 
 TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
     "main": ("Table 1: comparison of navigation models", (), [
         Row("Random", "random", paper="8.0 / 0.036"),
+        Row("Detection-only MLP, pre-training only (a reference, not in the paper)", "bc:detection"),
         Row("Baseline pre-training only (behaviour cloning)", "bc:baseline"),
         Row("Baseline (pre-training + A3C)", "a3c:baseline", paper=PAPER_BASELINE),
         Row("CRG-TSR without pre-training (A3C only)", "a3c:scratch", paper=PAPER_SCRATCH),
@@ -157,8 +162,8 @@ class Campaign:
     def finetune_dir(self, seed: int, job: str) -> Path:
         return self.out / f"seed{seed}" / "finetune" / job
 
-    def eval_path(self, seed: int, agent: str) -> Path:
-        return self.out / f"seed{seed}" / "eval" / f"{agent.replace(':', '-')}.json"
+    def eval_path(self, seed: int, agent: str, acting: str = "sample") -> Path:
+        return eval_path(self.out, seed, agent, acting)
 
     def pretrain(self, seed: int, job: str) -> Path:
         out = self.pretrain_dir(seed, job)
@@ -173,26 +178,35 @@ class Campaign:
         out = self.finetune_dir(seed, job)
         if not (out / "results.json").exists():
             init = ["--init", str(self.pretrain(seed, init_job))] if init_job else []
-            lr = FINETUNE_LR_PRETRAINED if init_job else FINETUNE_LR_SCRATCH
+            recipe = FINETUNE_PRETRAINED if init_job else FINETUNE_SCRATCH
             k = self.budget["eval_episodes"]
             self._stage(f"finetune {job} seed {seed}", [
                 "finetune", "--dataset", str(self.dataset), "--out", str(out), "--seed", str(seed),
-                *init, *extra, "--lr", lr, "--workers", str(self.workers), "--envs-per-worker", ENVS_PER_WORKER,
+                *init, *extra, *recipe, "--workers", str(self.workers),
                 "--steps", str(self.budget["finetune_steps"]), "--eval-every", str(self.budget["eval_every"]),
                 *(["--eval-episodes", str(k)] if k else []),
                 *(["--resume"] if (out / "last.pt").exists() else [])])
         return out / "best.pt"
 
     def evaluate(self, seed: int, agent: str) -> None:
-        path = self.eval_path(seed, agent)
-        if path.exists():
-            return
+        """Score ``agent`` on the test split: sampled actions (``eval_runs`` seeded runs) and,
+        for a neural agent, greedy actions (one run)."""
         kind, _, job = agent.partition(":")
-        spec = {"random": lambda: "random", "bc": lambda: str(self.pretrain(seed, job)),
-                "a3c": lambda: str(self.finetune(seed, job))}[kind]()
-        self._stage(f"evaluate {agent} seed {seed}", [
-            "evaluate", "--dataset", str(self.dataset), "--split", "test", "--agent", spec,
-            "--seed", str(seed), "--json", str(path)])
+        for acting in ("sample",) if kind == "random" else ("sample", "greedy"):
+            path = self.eval_path(seed, agent, acting)
+            if path.exists():
+                continue
+            spec = {"random": lambda: "random", "bc": lambda: str(self.pretrain(seed, job)),
+                    "a3c": lambda: str(self.finetune(seed, job))}[kind]()
+            runs = self.budget["eval_runs"] if acting == "sample" else 1
+            self._stage(f"evaluate {agent} seed {seed}" + ("" if acting == "sample" else " greedy"), [
+                "evaluate", "--dataset", str(self.dataset), "--split", "test", "--agent", spec,
+                "--seed", str(seed), "--acting", acting, "--runs", str(runs), "--json", str(path)])
+
+
+def eval_path(out: Path, seed: int, agent: str, acting: str = "sample") -> Path:
+    suffix = "" if acting == "sample" else f"-{acting}"
+    return out / f"seed{seed}" / "eval" / f"{agent.replace(':', '-')}{suffix}.json"
 
 
 # ---------------------------------------------------------------------- tables
@@ -203,24 +217,35 @@ def _cell(mean: float | None, std: float | None, percent: bool) -> str:
 
 
 def row_result(out: Path, agent: str, seeds: list[int]) -> dict | None:
-    """Aggregate of ``agent`` over the seeds that have a score (None if none has)."""
-    runs, accs = [], []
+    """Aggregate of ``agent`` over the seeds that have a score (None if none has): the mean
+    and sample std over every sampled evaluation run of every seed; ``sr_greedy``, the mean
+    greedy SR over the seeds that have one."""
+    runs, accs, greedy = [], [], []
     kind, _, job = agent.partition(":")
+    seeds_scored = 0
     for seed in seeds:
-        path = out / f"seed{seed}" / "eval" / f"{agent.replace(':', '-')}.json"
+        path = eval_path(out, seed, agent)
         if not path.exists():
             continue
+        seeds_scored += 1
         data = json.loads(path.read_text())
-        runs.append({"overall": data["per_run"][0] | {"episodes": data["overall"]["episodes"],
-                                                       "episodes_l5": data["overall"]["episodes_l5"]},
-                     "per_room_type": {}})
+        for run in data["per_run"]:
+            runs.append({"overall": run | {"episodes": data["overall"]["episodes"],
+                                           "episodes_l5": data["overall"]["episodes_l5"]},
+                         "per_room_type": {}})
+        greedy_path = eval_path(out, seed, agent, "greedy")
+        if greedy_path.exists():
+            greedy.append(json.loads(greedy_path.read_text())["overall"]["sr"])
         pre = out / f"seed{seed}" / "pretrain" / job / "results.json"
         if kind == "bc" and pre.exists():
             accs.append(json.loads(pre.read_text())["best"]["val_accuracy"])
     if not runs:
         return None
     agg = aggregate_runs(runs)["overall"]
-    agg["seeds"] = len(runs)
+    agg["seeds"] = seeds_scored
+    agg["runs"] = len(runs)
+    if greedy:
+        agg["sr_greedy"] = sum(greedy) / len(greedy)
     if accs:
         mean = sum(accs) / len(accs)
         agg["val_accuracy"] = mean
@@ -228,27 +253,59 @@ def row_result(out: Path, agent: str, seeds: list[int]) -> dict | None:
     return agg
 
 
+FAILURE_COLUMNS = (("success", "Success"), ("done_not_goal", "Done off goal"),
+                   ("done_target_out_of_view", "of which target not in view"), ("timeout", "Time-out"),
+                   ("looping", "of which looping"), ("failures_target_seen", "Failures that saw the target"))
+
+
+def failure_table(out: Path, seeds: list[int], rows: list[Row]) -> str:
+    """How the test episodes of each row ended (sampled runs, mean over seeds and runs; %)."""
+    header = ["Method", *(name for _, name in FAILURE_COLUMNS)]
+    lines = ["**How the episodes ended (Table 1's rows, sampled actions)**", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows:
+        found = [json.loads(p.read_text()).get("failures") for seed in seeds
+                 if (p := eval_path(out, seed, row.agent)).exists()]
+        found = [f for f in found if f]
+        if not found:
+            continue
+        cells = []
+        for key, _ in FAILURE_COLUMNS:
+            values = [f[key] for f in found if f.get(key) is not None]
+            cells.append(f"{100 * sum(values) / len(values):.1f}" if values else "-")
+        lines.append("| " + " | ".join([row.label, *cells]) + " |")
+    lines.append("")
+    lines.append("Shares of all episodes, except the last column (a share of the failed episodes). Looping: "
+                 "timed out having visited fewer than 10 distinct states.")
+    return "\n".join(lines)
+
+
 def write_tables(out: Path, seeds: list[int], names: list[str]) -> str:
     parts, data = [], {}
     for name in names:
         title, mark_cols, rows = TABLES[name]
-        header = ["Method", *mark_cols, "Seeds", "SR (ALL)", "SPL (ALL)", "SR (L_opt>=5)", "SPL (L_opt>=5)", "Val acc",
-                  "Paper SR / SPL"]
+        header = ["Method", *mark_cols, "Seeds", "SR (ALL)", "SPL (ALL)", "SR (L_opt>=5)", "SPL (L_opt>=5)",
+                  "SR greedy", "Val acc", "Paper SR / SPL"]
         lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         data[name] = {}
         for row in rows:
             agg = row_result(out, row.agent, seeds)
             data[name][row.label] = {"agent": row.agent, **(agg or {})}
             if agg is None:
-                cells = ["0", "-", "-", "-", "-", "-"]
+                cells = ["0", "-", "-", "-", "-", "-", "-"]
             else:
                 acc = _cell(agg["val_accuracy"], agg["val_accuracy_std"], False) if "val_accuracy" in agg else "-"
+                greedy = f"{100 * agg['sr_greedy']:.1f}" if "sr_greedy" in agg else "-"
                 cells = [str(agg["seeds"]), _cell(agg["sr"], agg["sr_std"], True), _cell(agg["spl"], agg["spl_std"], False),
-                         _cell(agg["sr_l5"], agg["sr_l5_std"], True), _cell(agg["spl_l5"], agg["spl_l5_std"], False), acc]
+                         _cell(agg["sr_l5"], agg["sr_l5_std"], True), _cell(agg["spl_l5"], agg["spl_l5_std"], False),
+                         greedy, acc]
             lines.append("| " + " | ".join([row.label, *row.marks, *cells, row.paper]) + " |")
         parts.append("\n".join(lines))
-    text = "\n\n".join(parts) + ("\n\nTest split; SR in %, SPL in [0, 1]; mean (sample std) over seeds, one "
-                                 "greedy evaluation per seed. Val acc: the pre-training action accuracy on "
+    if "main" in names:
+        parts.append(failure_table(out, seeds, TABLES["main"][2]))
+    text = "\n\n".join(parts) + ("\n\nTest split; SR in %, SPL in [0, 1]; mean (sample std) over every "
+                                 "sampled evaluation run of every seed (actions drawn from the policy, "
+                                 "seeded per run). SR greedy: argmax actions, mean over seeds. Val acc: the pre-training action accuracy on "
                                  "the validation rooms (behaviour-cloning rows; the paper's: 0.971). Paper: its SR (%) / SPL on "
                                  "AI2-THOR (ALL), every row after full A3C training (2M episodes unless noted).\n")
     with atomic_path(out / "tables.md") as tmp:

@@ -25,6 +25,11 @@ def test_tables_average_over_the_seeds_that_finished(tmp_path):
         pre.mkdir(parents=True)
         (pre / "results.json").write_text(json.dumps({"best": {"val_accuracy": acc}}))
     _score(tmp_path / "seed0" / "eval" / "random.json", 0.05, 0.01)
+    random = json.loads((tmp_path / "seed0" / "eval" / "random.json").read_text())
+    random["failures"] = {"success": 0.05, "done_not_goal": 0.9, "done_target_out_of_view": 0.5, "timeout": 0.05,
+                          "looping": 0.0, "failures_target_seen": None}
+    (tmp_path / "seed0" / "eval" / "random.json").write_text(json.dumps(random))
+    _score(tmp_path / "seed0" / "eval" / "bc-full-greedy.json", 0.1, 0.05)  # greedy: its own column
     text = paper_tables.write_tables(tmp_path, [0, 1], list(paper_tables.TABLES))
     data = json.loads((tmp_path / "tables.json").read_text())
     full = data["seq_len"]["L = 4"]
@@ -33,8 +38,10 @@ def test_tables_average_over_the_seeds_that_finished(tmp_path):
     assert full["val_accuracy"] == pytest.approx(0.6)
     assert data["main"]["Random"]["seeds"] == 1 and "val_accuracy" not in data["main"]["Random"]
     assert data["seq_len"]["L = 8"] == {"agent": "bc:L8"}  # not run: no numbers
-    assert "| L = 4 | 2 | 30.0(14.1) | 0.150(0.071) | 15.0(7.1) | 0.075(0.035) | 0.600(0.141) | 80.0 / 0.456 |" in text
-    assert "| L = 8 | 0 | - | - | - | - | - | 78.0 / 0.451 |" in text  # not run: the paper's number only
+    assert full["sr_greedy"] == pytest.approx(0.1) and "sr_greedy" not in data["main"]["Random"]
+    assert "| L = 4 | 2 | 30.0(14.1) | 0.150(0.071) | 15.0(7.1) | 0.075(0.035) | 10.0 | 0.600(0.141) | 80.0 / 0.456 |" in text
+    assert "| L = 8 | 0 | - | - | - | - | - | - | 78.0 / 0.451 |" in text  # not run: the paper's number only
+    assert "| Random | 5.0 | 90.0 | 50.0 | 5.0 | 0.0 | - |" in text  # how the main rows' episodes ended
     # the components table carries the check marks of the paper's Table 3
     assert "| full CRG-TSR | ✓ | ✓ | ✓ | ✓ | 2 |" in text
 

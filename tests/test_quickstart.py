@@ -13,11 +13,12 @@ from toolkit.cli import main
 def test_quickstart_runs_every_stage_and_writes_the_table(smoke_dataset, tmp_path, capsys):
     out = tmp_path / "qs"
     argv = ["quickstart", "--dataset", str(smoke_dataset), "--out", str(out), "--workers", "2",
-            "--pretrain-episodes", "40", "--pretrain-epochs", "1", "--finetune-episodes", "8",
+            "--pretrain-episodes", "40", "--pretrain-epochs", "1", "--dagger", "1", "--dagger-episodes", "10",
+            "--finetune-steps", "200",
             "--runs", "1", "--no-figures"]
     assert main(argv) == 0
     results = json.loads((out / "results.json").read_text())
-    assert set(results["agents"]) == {"Random", "Pretrained (behaviour cloning)", "CRG-TSR (pretrained + A3C)"}
+    assert set(results["agents"]) == {"Random", "Pretrained (behaviour cloning + DAgger)", "CRG-TSR (pretrained + A3C)"}
     for agg in results["agents"].values():
         assert 0.0 <= agg["overall"]["sr"] <= 1.0 and agg["overall"]["episodes"] > 0
     table = (out / "results.md").read_text()

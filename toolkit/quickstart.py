@@ -7,10 +7,12 @@ Stages, each the ordinary command with its own checkpoints and logs, so a rerun 
 is finished and resumes what was interrupted:
 
 1. ``build-dataset``  -> ``datasets/build/PRESET.h5``
-2. ``pretrain``       -> ``OUT/pretrain/`` (behaviour cloning on Dijkstra expert trajectories)
-3. ``finetune``       -> ``OUT/finetune/`` (A3C from the pretrained extractor)
-4. ``evaluate`` on the test rooms: Random, the pretrained (behaviour-cloning) agent and
-   the fine-tuned agent -> ``OUT/results.md`` and ``OUT/results.json``
+2. ``pretrain``       -> ``OUT/pretrain/`` (behaviour cloning on Dijkstra expert trajectories,
+   then DAgger rounds on the states the policy itself visits)
+3. ``finetune``       -> ``OUT/finetune/`` (A3C of the policy on the frozen pretrained model)
+4. ``evaluate`` on the test rooms, actions sampled from each policy, several seeded runs:
+   Random, the pretrained agent and the fine-tuned agent -> ``OUT/results.md`` and
+   ``OUT/results.json``
 5. ``visualize``      -> ``OUT/figures/``
 """
 
@@ -23,18 +25,18 @@ from pathlib import Path
 
 from toolkit.errors import CrgnavError
 
-# Budgets per preset: small enough for the smoke quick start to finish in ~10 minutes.
-# A3C fine-tunes at 1e-5, not the paper's 1e-4 (which is toolkit finetune's default): measured
-# on smoke from the same pretrained checkpoint with 2 workers, 1e-4 took the validation SR
-# from the behaviour-cloning 20% to 1% within 20 updates, 1e-5 raised it to 22-23% by
-# episodes 100-200 (best.pt keeps the best validation SR).
+# Budgets per preset (docs/design.md, "Training", has the measurements behind them). Pretraining
+# is behaviour cloning on expert trajectories followed by DAgger rounds; A3C then trains the
+# policy (LSTM, actor, critic) alone, on top of the frozen pretrained extractor and
+# behaviour-cloning head, at the paper's 1e-4 after a 10-update value warm-up. smoke's
+# budget keeps the whole quick start within ~10 minutes on 2 cores.
 BUDGETS = {
-    "smoke": {"pretrain_episodes": 2000, "pretrain_epochs": 4, "finetune_episodes": 300,
-              "finetune_lr": 1e-5, "eval_every": 100, "runs": 3},
-    "standard": {"pretrain_episodes": 6000, "pretrain_epochs": 6, "finetune_episodes": 20000,
-                 "finetune_lr": 1e-5, "eval_every": 1000, "runs": 5},
-    "paper": {"pretrain_episodes": 20000, "pretrain_epochs": 8, "finetune_episodes": 200000,
-              "finetune_lr": 1e-5, "eval_every": 10000, "runs": 5},
+    "smoke": {"pretrain_episodes": 3000, "pretrain_epochs": 1, "dagger": 2, "dagger_episodes": 1500,
+              "finetune_steps": 12000, "finetune_lr": 1e-4, "eval_every": 500, "runs": 3},
+    "standard": {"pretrain_episodes": 12000, "pretrain_epochs": 3, "dagger": 3, "dagger_episodes": 4000,
+                 "finetune_steps": 40000, "finetune_lr": 1e-4, "eval_every": 1000, "runs": 3},
+    "paper": {"pretrain_episodes": 20000, "pretrain_epochs": 3, "dagger": 6, "dagger_episodes": 8000,
+              "finetune_steps": 2_000_000, "finetune_lr": 1e-4, "eval_every": 10000, "runs": 3},
 }
 
 
@@ -46,9 +48,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every stage (default 0)")
     p.add_argument("--pretrain-episodes", type=int, help="expert trajectories for pretraining")
     p.add_argument("--pretrain-epochs", type=int, help="pretraining epochs")
-    p.add_argument("--finetune-episodes", type=int, help="A3C training episodes")
-    p.add_argument("--finetune-lr", type=float, help="A3C learning rate (default 1e-5, see toolkit/quickstart.py)")
-    p.add_argument("--runs", type=int, help="evaluation runs per agent")
+    p.add_argument("--dagger", type=int, help="DAgger rounds after the expert round")
+    p.add_argument("--dagger-episodes", type=int, help="rollouts per DAgger round")
+    p.add_argument("--finetune-steps", type=int, help="A3C environment steps")
+    p.add_argument("--finetune-lr", type=float, help="A3C learning rate of the policy (default 1e-4)")
+    p.add_argument("--runs", type=int, help="sampled evaluation runs per agent")
     p.add_argument("--no-figures", action="store_true", help="skip toolkit visualize")
 
 
@@ -79,15 +83,17 @@ def run(args: argparse.Namespace) -> int:
     if not (pre / "results.json").exists():
         _stage("pretrain", ["pretrain", "--dataset", str(dataset), "--out", str(pre), "--seed", seed,
                             "--episodes", str(budget["pretrain_episodes"]),
-                            "--epochs", str(budget["pretrain_epochs"]),
+                            "--epochs", str(budget["pretrain_epochs"]), "--dagger", str(budget["dagger"]),
+                            "--dagger-episodes", str(budget["dagger_episodes"]),
                             *(["--resume"] if (pre / "last.pt").exists() else [])])
     if not (fine / "results.json").exists():
         _stage("finetune", ["finetune", "--dataset", str(dataset), "--init", str(pre / "best.pt"),
                             "--out", str(fine), "--seed", seed, "--workers", str(args.workers),
-                            "--episodes", str(budget["finetune_episodes"]),
-                            "--lr", str(budget["finetune_lr"]), "--eval-every", str(budget["eval_every"]),
+                            "--steps", str(budget["finetune_steps"]), "--freeze-extractor",
+                            "--value-warmup", "10", "--lr", str(budget["finetune_lr"]),
+                            "--eval-every", str(budget["eval_every"]),
                             *(["--resume"] if (fine / "last.pt").exists() else [])])
-    table = evaluate_all(dataset, out, {"Random": "random", "Pretrained (behaviour cloning)": str(pre / "best.pt"),
+    table = evaluate_all(dataset, out, {"Random": "random", "Pretrained (behaviour cloning + DAgger)": str(pre / "best.pt"),
                                         "CRG-TSR (pretrained + A3C)": str(fine / "best.pt")},
                          runs=budget["runs"], seed=args.seed)
     if not args.no_figures:
