@@ -1,36 +1,41 @@
-"""``toolkit pretrain``: cross-entropy pretraining of the representation extractor + action head.
+"""``toolkit pretrain``: imitation learning of the representation extractor + action head.
 
-    toolkit pretrain --dataset smoke.h5 --model crg-tsr --out runs/pretrain
+    toolkit pretrain --dataset smoke.h5 --model crg-tsr --out runs/pretrain [--dagger 3]
 
-The paper's Section 3.6: windows of the last L observations along expert (Dijkstra)
-trajectories, labelled with the optimal action, train ``model.represent`` and a small MLP
-(``model.action_head``) with cross-entropy. Trajectories come from the train scenes, the
-validation samples from the val scenes (always expert trajectories, so accuracies are
-comparable between ``--trajectories expert`` and ``random``); see ``pretrain/trajectories.py``.
+The paper's Section 3.6, then DAgger: windows of the last L observations along expert
+(Dijkstra) trajectories, labelled with the optimal action, train ``model.represent``, a
+small MLP (``model.action_head``) and, with ``goal_head``, an auxiliary goal-state head.
+Trajectories come from the train scenes, the validation samples from the val scenes (always
+expert trajectories, so accuracies are comparable between ``--trajectories expert`` and
+``random``); see ``pretrain/trajectories.py``. After the expert round (``--epochs``), each
+of ``--dagger`` rounds rolls out the current policy mixed with the expert
+(``pretrain/dagger.py``), labels the visited states with the expert's action, adds them
+to the training set and trains ``--dagger-epochs`` more on the aggregate.
+
+Loss: ``--loss optimal-set`` (default; -log of the probability of all optimal actions,
+:func:`action_loss`) or ``expert`` (cross-entropy on the lowest-index optimal action), plus
+``--goal-weight`` x the goal head's binary cross-entropy.
 
 Loop: per epoch, shuffle (order = f(seed, epoch)), batches gathered from the in-memory arrays
-(``toolkit.models.inputs.gather``), Adam, per-step learning rate = linear warm-up (first 3%
-of the steps) then cosine decay to 5% of ``--lr``; gradients clipped to norm 1. After each
-epoch: a line on stdout and in ``OUT/log.jsonl`` (epoch, train_loss, val_loss,
-val_accuracy, lr, seconds), TensorBoard scalars in ``OUT/tb`` when tensorboard is
-installed, ``OUT/last.pt`` and (when validation accuracy improved) ``OUT/best.pt``, both
-atomic, both loadable with ``weights_only=True``. At the end ``OUT/results.json``.
+(``toolkit.models.inputs.gather``), AdamW (plain Adam at weight decay 0), per-step learning
+rate = linear warm-up (first 3% of the round's steps) then cosine decay to 5% of ``--lr``,
+restarted each round; gradients clipped to norm 1. After each epoch: validation (loss,
+action accuracy, accuracy within the optimal set, per state group, goal-head accuracy) and,
+with ``--val-sr`` (default), the SR of the behaviour-cloning agent on the val split's fixed
+episodes (``--acting``, sampled by default); a line on stdout and in ``OUT/log.jsonl``,
+TensorBoard scalars in ``OUT/tb`` when tensorboard is installed, ``OUT/last.pt`` and (when
+the selection metric improved: val SR, else val accuracy) ``OUT/best.pt``, both atomic,
+both loadable with ``weights_only=True``. At the end ``OUT/results.json``.
 
-``--resume`` continues from ``OUT/last.pt`` exactly: the samples are regenerated from the
-seed (their digest is checked), and model, Adam, scheduler and torch RNG states are restored,
-so the final weights equal an uninterrupted run's (same ``--threads``). It refuses a
-checkpoint of another model config, dataset fingerprint or training config.
+``--resume`` continues from ``OUT/last.pt`` exactly: the expert samples are regenerated from
+the seed (their digest is checked), the DAgger samples collected so far come from the
+checkpoint, and model, Adam, scheduler and torch RNG states are restored, so the final
+weights equal an uninterrupted run's (same ``--threads``). It refuses a checkpoint of
+another model config, dataset fingerprint or training config.
 
-Default learning rate. The paper starts at 1e-5, far too slow for our budgets. Measured on
-the smoke preset (crg-tsr default size, 300 train episodes = 1749 samples, 1067 val samples,
-batch 64, 4-epoch cosine schedule, seed 0, 2 heavily shared cores), val accuracy per epoch:
-lr 1e-3 -> 0.441, 0.481, 0.476, 0.358 (val loss rising after epoch 3: overfits the 4 train
-rooms); lr 3e-4 -> 0.517, 0.501 (epochs 1-2; the run was cut short by CPU contention).
-Majority class (MoveAhead) is 0.388, chance 1/6. Default: 3e-4 (better from the first epoch,
-less overfitting). 1e-4 and 1e-5 were not measured in time.
-With 2000 trajectories (11,425 samples; the default), 4 epochs at 3e-4 reach val accuracy
-0.52 (epoch 3) in about 2 minutes on 2 idle cores, and the behaviour-cloning agent scores
-20% SR on smoke val (random: 8%), 25% on test (random: 5.7%).
+Defaults (docs/design.md, "The recipe"): 12,000 expert trajectories, 3 epochs, 3 DAgger
+rounds of 4,000 rollouts at beta 0.5^r, peak learning rate 3e-4 (the paper's 1e-5 is far
+too slow for these budgets).
 """
 
 from __future__ import annotations
@@ -105,7 +110,7 @@ class PretrainConfig:
     (cross-entropy on the expert's lowest-index optimal action)"""
     goal_weight: float = 0.5
     """weight of the goal head's binary cross-entropy (with --goal-head)"""
-    dagger: int = 0
+    dagger: int = 3
     """DAgger rounds after the expert round: roll out the policy, label with the expert, retrain"""
     dagger_episodes: int = 4000
     """train episodes rolled out per DAgger round"""

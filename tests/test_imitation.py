@@ -21,7 +21,7 @@ from toolkit.offline.expert import optimal_action_sets, optimal_actions
 
 def tiny(dataset, out, **kw) -> PretrainConfig:
     base = dict(dataset=str(dataset), out=str(out), seq_len=2, layers=1, heads=2, episodes=12,
-                val_episodes=6, epochs=1, batch_size=16, threads=2, dagger_episodes=8)
+                val_episodes=6, epochs=1, batch_size=16, threads=2, dagger=0, dagger_episodes=8)
     base.update(kw)
     return PretrainConfig(**base)
 

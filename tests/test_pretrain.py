@@ -18,12 +18,12 @@ from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint, sa
 from toolkit.models.inputs import gather, window_ids
 
 TINY = ["--seq-len", "2", "--layers", "1", "--heads", "2", "--batch-size", "16", "--threads", "2",
-        "--no-progress"]
+        "--dagger", "0", "--no-progress"]
 
 
 def tiny_config(dataset, out, **kw) -> PretrainConfig:
     base = dict(dataset=str(dataset), out=str(out), seq_len=2, layers=1, heads=2, episodes=12,
-                val_episodes=6, epochs=1, batch_size=16, threads=2)
+                val_episodes=6, epochs=1, batch_size=16, threads=2, dagger=0)
     base.update(kw)
     return PretrainConfig(**base)
 

@@ -263,3 +263,13 @@ def test_preview_writes_png(tmp_path):
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     assert [p.name for p in out.parent.iterdir()] == ["preview.png"]  # no temp file left
+
+
+def test_depth_from_zbuffer_is_always_finite():
+    from toolkit.scenes.world import FAR, NEAR, depth_from_zbuffer
+
+    zbuf = np.array([[0.0, 0.5, 1.0], [np.nan, np.inf, -np.inf]], np.float32)
+    depth = depth_from_zbuffer(zbuf)
+    assert np.isfinite(depth).all()
+    assert depth[0, 0] == pytest.approx(NEAR, rel=1e-4) and depth[0, 2] == pytest.approx(FAR, rel=1e-3)
+    np.testing.assert_array_equal(depth[1], FAR)

@@ -52,6 +52,14 @@ def camera_vectors(rotation: float, horizon: float) -> tuple[np.ndarray, np.ndar
     return fwd, up
 
 
+def depth_from_zbuffer(zbuf: np.ndarray) -> np.ndarray:
+    """z-depth (m) from OpenGL depth-buffer values in [0, 1]. A triangle that TinyRenderer
+    fails to clip can still leave a non-finite value; it reads as the far plane, so no stored
+    depth or distance is ever NaN or inf."""
+    zbuf = np.where(np.isfinite(zbuf), np.clip(zbuf, 0.0, 1.0), 1.0)
+    return (FAR * NEAR / (FAR - (FAR - NEAR) * zbuf)).astype(np.float32)
+
+
 class SceneWorld:
     """One PyBullet client holding one room; ``render`` is one ``getCameraImage`` call.
 
@@ -132,10 +140,7 @@ class SceneWorld:
             lightSpecularCoeff=0.05, physicsClientId=self.client)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(s, s, 4)[:, :, :3].copy()
         zbuf = np.asarray(zbuf, dtype=np.float32).reshape(s, s)
-        depth = (FAR * NEAR / (FAR - (FAR - NEAR) * zbuf)).astype(np.float32)
-        # A triangle that TinyRenderer fails to clip can still leave a non-finite pixel;
-        # it reads as the far plane, so no stored depth or distance is ever NaN or inf.
-        depth[~np.isfinite(depth)] = FAR
+        depth = depth_from_zbuffer(zbuf)
         seg = np.asarray(seg, dtype=np.int64).reshape(s, s) + 1
         return Frame(rgb=rgb, depth=depth, distance=depth * self._ray_scale,
                      instance=self._instance_lut[seg], category=self._category_lut[seg])
