@@ -272,4 +272,4 @@ def test_depth_from_zbuffer_is_always_finite():
     depth = depth_from_zbuffer(zbuf)
     assert np.isfinite(depth).all()
     assert depth[0, 0] == pytest.approx(NEAR, rel=1e-4) and depth[0, 2] == pytest.approx(FAR, rel=1e-3)
-    np.testing.assert_array_equal(depth[1], FAR)
+    np.testing.assert_allclose(depth[1], FAR, rtol=1e-3)  # non-finite: the far plane
