@@ -488,8 +488,10 @@ def pretrain(cfg: PretrainConfig, progress: bool = True, stop_after: int | None 
                 group["lr"] = cfg.lr
             scheduler = torch.optim.lr_scheduler.LambdaLR(
                 optimizer, lambda s, n=round_steps: lr_factor(s, n))
-            if scheduler_state is not None and not first_of_round:
+            if scheduler_state is not None and not first_of_round:  # resumed inside a round
                 scheduler.load_state_dict(scheduler_state)
+                for group, lr in zip(optimizer.param_groups, scheduler.get_last_lr(), strict=True):
+                    group["lr"] = lr  # the step's rate as saved, not the new schedule's first
             scheduler_state = None
         t_epoch = time.perf_counter()
         order = np.random.default_rng([cfg.seed, 2, epoch]).permutation(len(train))

@@ -129,7 +129,8 @@ def test_padding_frames_change_nothing(kw):
 
 @pytest.mark.parametrize("kw", SWITCHES[:1] + [dict(graph=g) for g in ("distance", "attention", "recurrent")]
                          + [dict(temporal=False), dict(spatial=False), dict(region=False), dict(crg=False),
-                            dict(variant="baseline"), dict(gcn_order=2)])
+                            dict(variant="baseline"), dict(variant="detection"), dict(gcn_order=2),
+                            dict(action_feedback=True), dict(target_token=False)])
 def test_gradients_reach_every_parameter(kw):
     cfg = cfg_of(**kw)
     model = build_model(cfg, seed=0)
@@ -138,10 +139,11 @@ def test_gradients_reach_every_parameter(kw):
     prev = torch.tensor([[6, 0], [1, 2], [3, 4]])
     logits, value, _ = model.policy(rep, prev, obs.target)
     loss = logits.square().mean() + value.square().mean() + model.action_head(rep, obs.target).square().mean()
+    loss = loss + model.goal_logit(rep, obs.target).square().mean()
     loss.backward()
     dead = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not dead, dead
-    if cfg.variant != "baseline" and cfg.graph in ("crg", "recurrent") and cfg.crg:
+    if cfg.variant == "crg-tsr" and cfg.graph in ("crg", "recurrent") and cfg.crg:
         assert model.extractor.graph.E1.grad.abs().sum() > 0
 
 

@@ -248,7 +248,9 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
         torch.nn.utils.clip_grad_norm_(reference.parameters(), 1.0)
         assert stats["loss"] == pytest.approx(loss.total.item(), rel=1e-6)
         # the chunked extractor backward gives the whole recompute's gradient (summation order aside)
-        ref_grad = torch.cat([p.grad.flatten() for p in reference.parameters()])
+        # (A3C gives the goal head no gradient: zeros in the flat buffer, None in the reference)
+        ref_grad = torch.cat([(torch.zeros_like(p) if p.grad is None else p.grad).flatten()
+                              for p in reference.parameters()])
         torch.testing.assert_close(local.flat.grad, ref_grad, rtol=1e-4, atol=1e-6 * float(ref_grad.abs().max()))
         # the hand-off: shared Adam on the handed-off gradient == torch Adam on it, bit for bit
         mirror.grad = local.flat.grad.clone()
