@@ -19,15 +19,17 @@ and collects their reports. It writes to ``--out``:
   Both are written atomically and are ``toolkit evaluate --agent`` checkpoints.
 
 ``--init`` loads a ``toolkit pretrain`` checkpoint: its model config *is* the architecture
-(model switches given on the command line must agree with it), and its ``extractor.*`` and
-``bc_head.*`` weights are loaded with ``strict=True`` into ``model.extractor`` and
-``model.bc_head``. The policy LSTM, actor and critic (``policy_net``) start fresh: the
+(model switches given on the command line must agree with it), and its ``extractor.*``,
+``bc_head.*`` (and ``goal_head.*``) weights are loaded with ``strict=True`` into the same
+modules. The policy LSTM, actor and critic (``policy_net``) start fresh: the
 pretraining head is a feed-forward MLP with no recurrent state, so there is nothing of the
 same shape to copy. With the model's ``bc_prior`` (the default) the actor's logits are added
 to the bc_head's and the actor starts near zero, so step 0 plays the behaviour-cloning policy
 and A3C fine-tunes the head with the rest; with ``bc_prior=False`` (the paper's setting) the
-head gets no gradient and is carried along unchanged. Without
-``--init`` the whole model starts from scratch (the paper's "without pre-training" row).
+head gets no gradient and is carried along unchanged. ``--freeze-extractor`` (the recipe of
+docs/design.md) trains ``policy_net`` alone: the extractor and the pretrained heads keep their
+weights and the update skips the extractor backward. Without ``--init`` the whole model
+starts from scratch (the paper's "without pre-training" row).
 
 Ctrl-C stops the workers, saves ``last.pt`` and exits with status 130; ``--resume``
 continues from ``last.pt`` (model, optimizer state, counters, best SR). A worker that dies is
@@ -173,10 +175,11 @@ def run(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------- model setup
 def model_from_pretrain(path: str, dataset, arch: dict[str, Any], seed: int):
-    """A NavModel with the pretrained extractor (and bc_head) of ``path``; policy_net fresh.
+    """A NavModel with the pretrained extractor, bc_head (and goal_head) of ``path``;
+    policy_net fresh.
 
-    Explicit key mapping: ``extractor.<k>`` -> ``model.extractor.<k>`` and ``bc_head.<k>`` ->
-    ``model.bc_head.<k>``, each loaded with ``strict=True``. Any mismatch is a CrgnavError.
+    Explicit key mapping: ``<module>.<k>`` -> ``model.<module>.<k>`` for each of those modules,
+    each loaded with ``strict=True``. Any mismatch is a CrgnavError.
     """
     from toolkit.models import ModelConfig, build_model
     from toolkit.models.checkpoint import check_compatible, load_checkpoint
