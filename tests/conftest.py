@@ -38,8 +38,9 @@ def smoke_dataset(tmp_path_factory) -> Path:
     return out
 
 
-# Datasets every split-level correctness test (e.g. the expert scoring 1/1) must pass on.
-EVAL_DATASET_FIXTURES = ["synthetic_dataset", "smoke_dataset"]
+# Datasets every split-level correctness test (e.g. the expert scoring 1/1) must pass on; the
+# smoke build (a minute on 2 cores) belongs to the slow tier.
+EVAL_DATASET_FIXTURES = ["synthetic_dataset", pytest.param("smoke_dataset", marks=pytest.mark.slow)]
 
 
 @pytest.fixture(params=EVAL_DATASET_FIXTURES)
