@@ -282,25 +282,26 @@ def validate(model, dataset, samples, batch_size: int, loss_kind: str = "expert"
     ``goal_recall`` (of the goal states)."""
     import torch
 
+    from toolkit.constants import DONE
+
     model.eval()
     loss = 0.0
-    argmax, goal_pred = [], []
+    argmax, in_sets, goal_pred, goal_true = [], [], [], []
     with torch.inference_mode():
         for i in range(0, len(samples), 4 * batch_size):
             sl = slice(i, i + 4 * batch_size)
             logits, goal = batch_heads(model, dataset, samples.windows[sl], samples.targets[sl])
-            labels, optimal, _ = sample_targets(dataset, samples, sl)
+            labels, optimal, is_goal = sample_targets(dataset, samples, sl)
             loss += float(action_loss(logits, optimal, labels, loss_kind, reduction="sum"))
-            argmax.append(logits.argmax(-1).numpy())
+            pred = logits.argmax(-1)
+            argmax.append(pred.numpy())
+            in_sets.append(optimal.gather(1, pred[:, None])[:, 0].numpy())
             if goal is not None:
                 goal_pred.append((goal > 0).numpy())
+                goal_true.append(is_goal.numpy().astype(bool))
     model.train()
-    from toolkit.constants import DONE
-    from toolkit.offline.expert import optimal_action_sets
-
-    pred = np.concatenate(argmax)
+    pred, in_set = np.concatenate(argmax), np.concatenate(in_sets)
     states, targets = samples.windows[:, -1], samples.targets
-    in_set = optimal_action_sets(dataset, states, targets)[np.arange(len(pred)), pred]
     in_view = dataset.present[states, targets].astype(bool)
     groups = {"done": samples.labels == DONE, "target_in_view": (samples.labels != DONE) & in_view,
               "target_out_of_view": (samples.labels != DONE) & ~in_view}
@@ -309,8 +310,7 @@ def validate(model, dataset, samples, batch_size: int, loss_kind: str = "expert"
     for name, mask in groups.items():
         out[f"set_accuracy_{name}"] = float(in_set[mask].mean()) if mask.any() else None
     if goal_pred:
-        is_goal = dataset.goal[states, targets].astype(bool)
-        g = np.concatenate(goal_pred)
+        is_goal, g = np.concatenate(goal_true), np.concatenate(goal_pred)
         out["goal_accuracy"] = float((g == is_goal).mean())
         out["goal_recall"] = float(g[is_goal].mean()) if is_goal.any() else None
     return out
