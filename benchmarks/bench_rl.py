@@ -2,7 +2,7 @@
 
 Run: python benchmarks/bench_rl.py [--dataset datasets/build/smoke.h5] [--steps 1200]
     [--envs-per-worker 4] [--workers 1,2] [--precision auto] [--act-precision fp32]
-    [--extractor-chunk 20]
+    [--extractor-chunk 20] [--device cpu]
 Without --dataset (and without datasets/build/smoke.h5) a synthetic dataset with the smoke
 preset's dimensions (512 x 2 x 2 features, appearance 256) is written to a temporary folder.
 The workers are the real ones (:func:`rl.worker.worker_main`: batched acting over E envs,
@@ -51,10 +51,10 @@ def _forkserver_pid() -> int | None:
 
 
 def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precision: str,
-            act_precision: str, chunk: int, sample_every: float | None) -> dict:
+            act_precision: str, chunk: int, sample_every: float | None, device: str = "cpu") -> dict:
     """One run of ``workers`` workers; memory sampled every ``sample_every`` s (None: not at
     all, so that the sampling, whose page-table walks take CPU from the workers, cannot slow
-    the timed run)."""
+    the timed run); ``device``: where the workers' local models compute (``--device``)."""
     from rl.config import FinetuneConfig
     from rl.shared_adam import FlatParameters, SharedAdam
     from rl.worker import Progress, worker_context, worker_main
@@ -70,7 +70,7 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
     progress = Progress(ctx)
     procs = [ctx.Process(target=worker_main, daemon=True,
                          args=(r, cfg, model_cfg, dataset, optimizer, q, stop, progress,
-                               (None, None), 1000 + r)) for r in range(workers)]
+                               (None, None), 1000 + r, None, device)) for r in range(workers)]
     for p in procs:
         p.start()
     started: set[int] = set()
@@ -158,8 +158,13 @@ def main() -> None:
                         help="seconds between memory samples in the memory runs (an update takes ~0.6 s)")
     parser.add_argument("--extractor-chunk", type=int, default=None,
                         help="windows per chunk of the extractor backward (default: toolkit finetune's)")
+    parser.add_argument("--device", default="cpu", help="the workers' learner device: cpu, cuda or cuda:N "
+                        "(toolkit finetune --device)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    from toolkit.device import resolve_device
+
+    device = str(resolve_device(args.device))
     from toolkit.offline.dataset import open_dataset
 
     path = args.dataset
@@ -181,12 +186,14 @@ def main() -> None:
     cores = os.cpu_count() or 1
     print(f"dataset {path}: features {dataset.feature_shape}, appearance {dataset.appearance_dim}, "
           f"{dataset.num_states} states; {cores} cores; {envs} envs per worker, num_steps {args.num_steps}, "
-          f"recompute precision {precision}, acting precision {act_precision}, extractor chunk {chunk}")
+          f"recompute precision {precision}, acting precision {act_precision}, extractor chunk {chunk}, "
+          f"device {device}")
     results = []
     for n in args.workers.split(","):  # a timed run, then a memory run of the same setting
-        timed = measure(dataset, int(n), args.steps, args.num_steps, envs, precision, act_precision, chunk, None)
+        timed = measure(dataset, int(n), args.steps, args.num_steps, envs, precision, act_precision, chunk, None,
+                        device)
         r = measure(dataset, int(n), args.steps, args.num_steps, envs, precision, act_precision, chunk,
-                    args.sample_every)
+                    args.sample_every, device)
         results.append(r | {k: timed[k] for k in ("steps", "seconds", "steps_per_s")})
     print(f"speed: runs without memory sampling; memory: second runs, sampled every {args.sample_every} s")
     for r in results:

@@ -50,10 +50,10 @@ def gae(rewards: Tensor, values: Tensor, bootstrap: Tensor | float, gamma: float
         tau: float = TAU) -> Tensor:
     """Generalized advantage estimates (T,) from rewards (T,), values (T,), bootstrap V_T."""
     values = values.detach()
-    nxt = torch.cat([values[1:], torch.as_tensor(bootstrap, dtype=values.dtype).reshape(1)])
+    nxt = torch.cat([values[1:], torch.as_tensor(bootstrap, dtype=values.dtype, device=values.device).reshape(1)])
     deltas = rewards + gamma * nxt - values  # (T,)
     out = torch.empty_like(deltas)
-    running = torch.zeros((), dtype=deltas.dtype)
+    running = deltas.new_zeros(())
     for t in range(deltas.shape[0] - 1, -1, -1):
         running = deltas[t] + gamma * tau * running
         out[t] = running
@@ -68,7 +68,7 @@ def a3c_loss(logits: Tensor, values: Tensor, actions: Tensor, rewards: Tensor,
     logits (T, A), values (T,) (both with gradients), actions (T,) int64, rewards (T,),
     bootstrap: V_T as a float or 0-d tensor (detached; 0 after a terminal step).
     """
-    bootstrap = torch.as_tensor(bootstrap, dtype=values.dtype).detach()
+    bootstrap = torch.as_tensor(bootstrap, dtype=values.dtype, device=values.device).detach()
     log_probs = torch.log_softmax(logits, -1)  # (T, A)
     entropy = -(log_probs.exp() * log_probs).sum(-1)  # (T,)
     chosen = log_probs.gather(1, actions.long()[:, None]).squeeze(1)  # (T,)
@@ -94,7 +94,7 @@ def batched_a3c_loss(logits: Tensor, values: Tensor, actions: Tensor, rewards: T
     values_d = values.detach()
     bootstrap = bootstrap.to(values.dtype).detach()
     maskf = mask.to(values.dtype)
-    last = torch.arange(t) == (mask.sum(1) - 1)[:, None]  # (S, T): each rollout's last step
+    last = torch.arange(t, device=mask.device) == (mask.sum(1) - 1)[:, None]  # (S, T): each rollout's last step
     nxt = torch.cat([values_d[:, 1:], values_d.new_zeros(s, 1)], 1)
     nxt = torch.where(last, bootstrap[:, None], nxt)  # V_{t+1}, the bootstrap after the last step
     deltas = (rewards + gamma * nxt - values_d) * maskf  # (S, T)

@@ -70,6 +70,11 @@ class FinetuneConfig:
                            "backpropagated pass): fp32, bf16 or auto (bf16 on CPUs with AMX)", default="auto")
     act_precision: str = _help("matmul precision of acting, validation and the update's policy (LSTM) pass: "
                                "fp32, bf16 or auto (small batches are fastest in fp32 on CPUs)", default="fp32")
+    device: str = _help("where the learner side computes: each worker's local model (acting and the update's "
+                        "forward and backward) and validation. auto (CUDA when present, else the CPU), cpu, "
+                        "cuda or cuda:N; auto and cuda deal the workers out over the GPUs (under torchrun, "
+                        "each rank's to its local GPU). The shared model and Adam stay in host shared memory",
+                        default="auto")
     eval_every: int = _help("validate on the fixed val episodes every this many episodes",
                             default=200)
     eval_episodes: int | None = _help("validate on only the first K val episodes", default=None)

@@ -9,6 +9,10 @@ draw for all E; then each env steps. An env whose episode ends closes its rollou
 one env's ``num_steps`` steps may hold several rollouts, each an A3C rollout of its own.
 After the last step one batched forward gives the bootstrap values V_T of the rollouts cut
 by ``num_steps`` (and of those truncated mid-way).
+
+On a GPU (``toolkit finetune --device``) the model, the LSTM states and the rollouts'
+representations live there; windows, actions and rewards stay on the host, and the action
+draw is made on the host from the softmax, so a seed draws the same actions on every device.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import torch
 from torch import Tensor
 
 from toolkit.constants import NUM_ACTIONS
+from toolkit.device import module_device, to_device
 from toolkit.env import OfflineNavEnv
 from toolkit.models import NavModel
 from toolkit.models.inputs import gather
@@ -62,12 +67,13 @@ class VecActor:
         self.dataset = dataset
         self.envs = envs
         self.length = model.config.seq_len
+        self.device = module_device(model)  # observations go there once per step; the draw stays on the host
         self.generator = torch.Generator().manual_seed(seed)
         n = len(envs)
         self.window = np.full((n, self.length), -1, dtype=np.int64)
         self.targets = np.zeros(n, dtype=np.int64)
         self.prev = np.full(n, NO_ACTION, dtype=np.int64)
-        self.state = model.initial_state(n)
+        self.state = model.initial_state(n)  # on the model's device
         self.reward = np.zeros(n)
         self.infos: list[dict] = [{} for _ in range(n)]
         for e in range(n):
@@ -86,9 +92,10 @@ class VecActor:
 
     def _forward(self, window: np.ndarray, targets: np.ndarray, prev: np.ndarray,
                  state: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor], Tensor]:
-        obs = gather(self.dataset, window, targets)  # (B, L) frames, one gather for all envs
+        obs = to_device(gather(self.dataset, window, targets), self.device)  # (B, L) frames, one gather for all envs
         rep = self.model.represent(obs)  # (B, 1, D)
-        logits, values, state = self.model.policy(rep, torch.from_numpy(prev)[:, None], obs.target, state)
+        prev_t = torch.from_numpy(prev)[:, None].to(self.device)
+        logits, values, state = self.model.policy(rep, prev_t, obs.target, state)
         return logits[:, 0], values[:, 0], state, rep[:, 0]  # (B, 6), (B,), (h, c), (B, D)
 
     def episode_stats(self, e: int) -> dict[str, Any]:
@@ -122,9 +129,10 @@ class VecActor:
             for t in range(num_steps):
                 logits, _, (h, c), rep = self._forward(self.window, self.targets, self.prev, self.state)
                 if reps_buf is None:
-                    reps_buf = torch.empty(num_steps, n, rep.shape[-1])
+                    reps_buf = rep.new_empty(num_steps, n, rep.shape[-1])
                 reps_buf[t] = rep
-                drawn = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.generator)[:, 0]
+                probs = torch.softmax(logits, -1).cpu()  # the host generator: the same draws on every device
+                drawn = torch.multinomial(probs, 1, generator=self.generator)[:, 0]
                 windows[t], targets[t], prevs[t] = self.window, self.targets, self.prev
                 actions[t] = drawn.numpy()
                 stepped, halted = n, False

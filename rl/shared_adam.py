@@ -38,18 +38,19 @@ from torch import Tensor, nn
 class FlatParameters:
     """A model whose parameters are views of one flat buffer ``data`` (P,), its gradients
     views of one flat buffer ``grad`` (P,) (zeroed with :meth:`zero_grad`, accumulated in
-    place by ``backward``). With ``share=True`` ``data`` is in shared memory (no ``grad``:
-    the shared model is never backpropagated)."""
+    place by ``backward``), both on the model's device. With ``share=True`` ``data`` is in
+    shared memory (a CPU model; no ``grad``: the shared model is never backpropagated)."""
 
     def __init__(self, model: nn.Module, share: bool = False) -> None:
         self.params = list(model.parameters())
         self.shapes = [tuple(p.shape) for p in self.params]
         self.numels = [p.numel() for p in self.params]
         total = sum(self.numels)
-        self.data = torch.empty(total, dtype=torch.float32)
+        device = self.params[0].device if self.params else torch.device("cpu")  # a worker's model may sit on a GPU
+        self.data = torch.empty(total, dtype=torch.float32, device=device)
         if share:
             self.data.share_memory_()
-        self.grad: Tensor | None = None if share else torch.zeros(total, dtype=torch.float32)
+        self.grad: Tensor | None = None if share else torch.zeros(total, dtype=torch.float32, device=device)
         for p, view in zip(self.params, self.views(self.data), strict=True):
             view.copy_(p.detach())
             p.data = view

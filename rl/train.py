@@ -8,7 +8,11 @@ The main process loads the dataset once (``share_memory()``: workers map it), ho
 shared model (its parameters are views of one shared flat buffer) and the
 :class:`~rl.shared_adam.SharedAdam`, starts ``--workers`` processes from a fork server
 (:func:`rl.worker.worker_main`; each steps ``--envs-per-worker`` environments in lockstep),
-and collects their reports. It writes to ``--out``:
+and collects their reports. ``--device`` puts the learner side on a GPU: every worker's local
+model (acting, the update's forward and backward) and validation run there, while the shared
+model and Adam stay in host shared memory (one host-to-device copy of the weights and one
+device-to-host copy of the gradient per update; :class:`rl.update.LocalModels`). It writes to
+``--out``:
 
 - ``log.jsonl``: one ``{"kind": "train", ...}`` line every ``--log-every`` episodes (means
   since the previous line and moving averages over the last 100 episodes: reward, success
@@ -205,6 +209,9 @@ class Trainer:
             raise CrgnavError(f"--resume: {self.last_path} not found")
         if not cfg.dataset:
             raise CrgnavError("--dataset is required")
+        from rl.worker import worker_devices
+
+        self.devices = worker_devices(cfg.device, cfg.workers, ctx.local_rank if ctx is not None else None)
         ds = open_dataset(cfg.dataset, splits=("train", "val"))
         if not ds.scene_indices("train"):
             raise CrgnavError(f"{cfg.dataset} has no train scenes")
@@ -236,10 +243,13 @@ class Trainer:
                 group["lr"] = cfg.lr
         self.optimizer.share_memory()
         ds.share_memory()
-        from rl.update import worker_model
+        import torch
+
+        from rl.update import device_precision, worker_model
 
         self.eval_model = build_model(self.model_config)  # snapshots to save (the model's own config)
-        self.val_model = worker_model(self.model_config, cfg.act_precision)  # the same, validated
+        device = torch.device(self.devices[0])  # validation runs where the first worker does
+        self.val_model = worker_model(self.model_config, device_precision(cfg.act_precision, device), device)
 
     # -------------------------------------------------------------- validation
     def validate(self) -> dict:
@@ -403,7 +413,7 @@ def _finetune_rank(cfg: FinetuneConfig, here) -> int:
     procs = [ctx.Process(target=worker_main, name=f"a3c-worker-{rank}", daemon=True,
                          args=(rank, cfg, trainer.model_config, trainer.dataset, trainer.optimizer,
                                queue, stop, progress, trainer.limits(), base_seed + 7919 * rank,
-                               failure_hook(rank)))
+                               failure_hook(rank), trainer.devices[rank]))
              for rank in range(cfg.workers)]
     _start_ignoring_sigint(procs)
 
@@ -507,7 +517,8 @@ def _finetune_rank(cfg: FinetuneConfig, here) -> int:
             **dict(trainer.counters), "final_val": {k: row.get(k) for k in ("sr", "spl", "sr_l5", "spl_l5")},
             "best_val_sr": trainer.best_sr, "init_val": trainer.init_val,
             "best": str(trainer.best_path), "last": str(trainer.last_path),
-            "world_size": here.world_size, "all_ranks": totals, "sync_rounds": 0 if sync is None else sync.rounds})
+            "world_size": here.world_size, "devices": sorted(set(trainer.devices)), "all_ranks": totals,
+            "sync_rounds": 0 if sync is None else sync.rounds})
     except WorkerDied as exc:
         bar.close()
         message, rank, tb = exc.args

@@ -43,13 +43,27 @@ from rl.a3c import LossTerms, batched_a3c_loss
 from rl.config import FinetuneConfig
 from rl.rollout import NO_ACTION, Rollout, packed_windows, policy_rows
 from rl.shared_adam import FlatParameters, SharedAdam
+from toolkit.device import to_device
 from toolkit.models import ModelConfig, NavModel, build_model
 from toolkit.models.inputs import gather
 
 
-def worker_model(config: ModelConfig, precision: str) -> NavModel:
-    """A worker's local model: the shared architecture, its matmuls at ``precision``."""
-    return build_model(dataclasses.replace(config, precision=precision))
+def worker_model(config: ModelConfig, precision: str, device: torch.device | None = None) -> NavModel:
+    """A worker's local model: the shared architecture, its matmuls at ``precision``, on
+    ``device`` (None: the CPU)."""
+    model = build_model(dataclasses.replace(config, precision=precision))
+    return model if device is None else model.to(device)
+
+
+def device_precision(precision: str, device: torch.device) -> str:
+    """``precision`` for an A3C worker on ``device``: ``auto`` on a GPU without bf16 (pre-Ampere,
+    where autocast would be fp16) is fp32, since A3C's chunked backward takes no loss scaling;
+    everything else unchanged (on the CPU always)."""
+    from toolkit.device import autocast_dtype
+
+    if device.type != "cpu" and precision == "auto" and autocast_dtype(device.type, precision) == torch.float16:
+        return "fp32"
+    return precision
 
 
 class LocalModels:
@@ -59,15 +73,25 @@ class LocalModels:
     holding the very same modules (NavModel reads its precision from ``config`` at every
     call), so no second set of weights. ``fast=False`` (the reference update) runs both in
     fp32 and leaves the LSTM's gradients to autograd.
+
+    ``device`` (``toolkit finetune --device``): where the local model acts and computes its
+    update. The shared model and its Adam stay in host shared memory: :meth:`sync` copies the
+    shared weights in (host to device) and :meth:`host_grad` hands the gradient back (device to
+    a pinned host buffer), two P-sized copies per update.
     """
 
     def __init__(self, config: ModelConfig, precision: str, act_precision: str, freeze: bool = False,
-                 fast: bool = True) -> None:
+                 fast: bool = True, device: torch.device | None = None) -> None:
         self.fast = fast
+        self.device = torch.device("cpu") if device is None else device
         if not fast:
             precision = act_precision = "fp32"
-        self.train = worker_model(config, precision)
+        precision = device_precision(precision, self.device)
+        act_precision = device_precision(act_precision, self.device)
+        self.train = worker_model(config, precision, self.device)
         self.flat = FlatParameters(self.train)
+        self._host_grad = None if self.device.type == "cpu" else torch.empty(
+            self.flat.data.numel(), pin_memory=torch.cuda.is_available())
         if freeze:  # only policy_net learns; the others' gradient views stay zero
             for name, p in self.train.named_parameters():
                 if not name.startswith("policy_net."):
@@ -81,6 +105,12 @@ class LocalModels:
     def sync(self, shared: Tensor) -> None:
         self.flat.data.copy_(shared)
 
+    def host_grad(self) -> Tensor:
+        """The flat gradient on the host, for the shared Adam (itself on the CPU)."""
+        if self._host_grad is None:
+            return self.flat.grad
+        return self._host_grad.copy_(self.flat.grad)
+
 
 def policy_pass(model: NavModel, rollouts: list[Rollout], rep: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Logits (S, T, 6), values (S, T) and mask (S, T) of S rollouts (T the longest) from their
@@ -91,11 +121,12 @@ def policy_pass(model: NavModel, rollouts: list[Rollout], rep: Tensor) -> tuple[
     """
     lengths = [r.num_steps for r in rollouts]
     s, t = len(rollouts), max(lengths)
+    device = rep.device
     rows = policy_rows(rollouts)
     width = max(sum(lengths[i] for i in row) for row in rows)
     packed_at = np.cumsum([0, *lengths])  # rollout i's steps are rep[packed_at[i] : packed_at[i + 1]]
     row_pos = np.empty(len(rep), dtype=np.int64)  # each packed step's position in the rows (R * width)
-    reset = torch.zeros(len(rows), width, dtype=torch.bool)
+    reset = torch.zeros(len(rows), width, dtype=torch.bool)  # built on the host, moved once
     for k, row in enumerate(rows):
         step = 0  # where rollout i begins in row k
         for i in row:
@@ -103,20 +134,21 @@ def policy_pass(model: NavModel, rollouts: list[Rollout], rep: Tensor) -> tuple[
             reset[k, step] = step > 0
             step += lengths[i]
     pos = torch.from_numpy(row_pos)
-    x = rep.new_zeros(len(rows) * width, rep.shape[-1]).index_copy(0, pos, rep)
     prev = torch.full((len(rows) * width,), NO_ACTION, dtype=torch.int64)
     prev[pos] = torch.from_numpy(np.concatenate([r.prev_actions for r in rollouts]))
     targets = torch.zeros(len(rows) * width, dtype=torch.int64)
     targets[pos] = torch.from_numpy(np.repeat([r.target for r in rollouts], lengths))
+    mask = torch.arange(t)[None, :] < torch.tensor(lengths)[:, None]  # (S, T)
+    at_mask = mask.flatten().nonzero()[:, 0]  # the rollouts' real steps in (S, T), in packed order
+    pos, prev, targets, reset, mask, at_mask = (a.to(device) for a in (pos, prev, targets, reset, mask, at_mask))
+    x = rep.new_zeros(len(rows) * width, rep.shape[-1]).index_copy(0, pos, rep)
     layers, hidden = model.config.lstm_layers, model.config.hidden
-    zeros = torch.zeros(layers, hidden)
+    zeros = rep.new_zeros(layers, hidden, dtype=torch.float32)
     first = [rollouts[row[0]].state for row in rows]
     h = torch.stack([zeros if st is None else st[0] for st in first], 1)  # (layers, R, H)
     c = torch.stack([zeros if st is None else st[1] for st in first], 1)
     logits, values, _ = model.policy(x.view(len(rows), width, -1), prev.view(len(rows), width),
                                      targets.view(len(rows), width), (h, c), reset)
-    mask = torch.arange(t)[None, :] < torch.tensor(lengths)[:, None]  # (S, T)
-    at_mask = mask.flatten().nonzero()[:, 0]  # the rollouts' real steps in (S, T), in packed order
     out_logits = logits.new_zeros(s * t, logits.shape[-1]).index_copy(0, at_mask, logits.flatten(0, 1)[pos])
     out_values = values.new_zeros(s * t).index_copy(0, at_mask, values.flatten()[pos])
     return out_logits.view(s, t, -1), out_values.view(s, t), mask
@@ -125,11 +157,13 @@ def policy_pass(model: NavModel, rollouts: list[Rollout], rep: Tensor) -> tuple[
 def batch_loss(logits: Tensor, values: Tensor, mask: Tensor, rollouts: list[Rollout], cfg: FinetuneConfig) -> LossTerms:
     """The sum of the rollouts' A3C losses (:func:`rl.a3c.batched_a3c_loss`) from the
     :func:`policy_pass` outputs: actions, rewards and bootstraps laid out as (S, T)."""
+    host_mask = mask.cpu()
     actions = torch.zeros(mask.shape, dtype=torch.int64)
     rewards = torch.zeros(mask.shape)
-    actions[mask] = torch.from_numpy(np.concatenate([r.actions for r in rollouts]))
-    rewards[mask] = torch.from_numpy(np.concatenate([r.rewards for r in rollouts]))
+    actions[host_mask] = torch.from_numpy(np.concatenate([r.actions for r in rollouts]))
+    rewards[host_mask] = torch.from_numpy(np.concatenate([r.rewards for r in rollouts]))
     bootstrap = torch.tensor([r.bootstrap for r in rollouts])
+    actions, rewards, bootstrap = (a.to(mask.device) for a in (actions, rewards, bootstrap))
     return batched_a3c_loss(logits, values, actions, rewards, mask, bootstrap, cfg.gamma, cfg.tau,
                             cfg.entropy_beta, cfg.value_coef)
 
@@ -150,7 +184,7 @@ def update(local: LocalModels, optimizer: SharedAdam, dataset, rollouts: list[Ro
         rep = torch.cat([r.reps for r in rollouts]).detach().requires_grad_(not frozen)  # (W, D)
         policy_model = local.act
     else:  # the whole recompute as one graph
-        rep = model.represent(gather(dataset, windows, targets))[:, 0]  # (W, D)
+        rep = model.represent(to_device(gather(dataset, windows, targets), local.device))[:, 0]  # (W, D)
         policy_model = model
     logits, values, mask = policy_pass(policy_model, rollouts, rep)  # (S, T, 6), (S, T), (S, T)
 
@@ -160,14 +194,15 @@ def update(local: LocalModels, optimizer: SharedAdam, dataset, rollouts: list[Ro
     if local.fast and rep.grad is not None:  # dLoss/dF through the extractor, chunk by chunk
         grad, chunk = rep.grad, cfg.extractor_chunk
         for i in range(0, len(windows), chunk):
-            part = model.represent(gather(dataset, windows[i : i + chunk], targets[i : i + chunk]))[:, 0]
+            obs = to_device(gather(dataset, windows[i : i + chunk], targets[i : i + chunk]), local.device)
+            part = model.represent(obs)[:, 0]
             part.backward(grad[i : i + chunk])
 
     # ALGO LOGIC: hand-off: clip, then step the shared Adam on the flat local gradient (the
     # parameters' grads are views of it; those A3C gives no gradient hand over zeros, so Adam
     # leaves them exactly as they are)
     norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm, foreach=True)
-    optimizer.step_with(local.flat.grad)
+    optimizer.step_with(local.host_grad())
     return {"loss": loss.total.item(), "policy_loss": loss.policy.item(), "value_loss": loss.value.item(),
             "entropy": loss.entropy.item(), "grad_norm": float(norm), "steps": sum(r.num_steps for r in rollouts),
             "rollouts": len(rollouts)}

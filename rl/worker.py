@@ -80,6 +80,24 @@ def _release_free_memory() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
+def worker_devices(spec: str, workers: int, local_rank: int | None = None) -> list[str]:
+    """Each worker's device for ``--device spec``: the CPU for all, or ``auto`` / ``cuda``
+    with CUDA: worker r on GPU r mod the GPU count (under torchrun, ``local_rank``'s GPU for
+    all the rank's workers); ``cuda:N``: all on N. A device that is not there is one
+    CrgnavError (:func:`toolkit.device.resolve_device`)."""
+    from toolkit.device import cuda_count, resolve_device
+
+    device = resolve_device(spec)
+    if device.type == "cpu":
+        return ["cpu"] * workers
+    if str(spec).strip().lower() not in ("auto", "cuda"):
+        return [str(device)] * workers
+    count = cuda_count()
+    if local_rank is not None:
+        return [f"cuda:{local_rank % count}"] * workers
+    return [f"cuda:{r % count}" for r in range(workers)]
+
+
 def worker_context():
     """The multiprocessing context for workers: "forkserver" where available, else "spawn".
 
@@ -101,17 +119,19 @@ def worker_context():
 
 def worker_main(rank: int, cfg: FinetuneConfig, model_config: ModelConfig, dataset, optimizer: SharedAdam,
                 queue, stop, progress: Progress, budget: tuple[int | None, int | None], seed: int,
-                fail: tuple[int, bool] | None = None) -> None:
+                fail: tuple[int, bool] | None = None, device: str = "cpu") -> None:
     """Entry point of a worker process (see :func:`worker_context`).
 
     ``optimizer`` carries the shared flat parameters (``optimizer.flat``); ``budget``: the
     (episodes, steps) totals of the run (None = no limit on that one); ``fail``: the testing
-    hook (:func:`failure_hook`).
+    hook (:func:`failure_hook`); ``device``: where the local model computes
+    (:func:`worker_devices`).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     torch.set_num_threads(1)
     try:
-        local = LocalModels(model_config, cfg.precision, cfg.act_precision, freeze=cfg.freeze_extractor)
+        local = LocalModels(model_config, cfg.precision, cfg.act_precision, freeze=cfg.freeze_extractor,
+                            device=torch.device(device))
         if local.flat.data.numel() != optimizer.flat.numel():
             raise RuntimeError(f"the shared model has {optimizer.flat.numel()} parameters, "
                                f"the worker's {local.flat.data.numel()}")

@@ -89,8 +89,35 @@ def test_to_device_leaves_cpu_batches_alone(synthetic):
     assert to_device(obs, torch.device("cpu")) is obs
 
 
+def test_a3c_workers_are_dealt_out_over_the_gpus(fake_gpus):
+    from rl.worker import worker_devices
+
+    fake_gpus(0)
+    assert worker_devices("auto", 3) == ["cpu"] * 3
+    fake_gpus(2)
+    assert worker_devices("auto", 3) == ["cuda:0", "cuda:1", "cuda:0"]
+    assert worker_devices("cuda", 2) == ["cuda:0", "cuda:1"]
+    assert worker_devices("cuda:1", 2) == ["cuda:1"] * 2  # an explicit GPU takes them all
+    assert worker_devices("auto", 2, local_rank=1) == ["cuda:1"] * 2  # under torchrun: the rank's GPU
+    assert worker_devices("cpu", 2) == ["cpu"] * 2
+    with pytest.raises(CrgnavError, match="cuda:2"):
+        worker_devices("cuda:2", 1)
+
+
+def test_a3c_precision_per_device(monkeypatch):
+    from rl.update import device_precision
+
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: False)
+    cuda = torch.device("cuda", 0)
+    assert device_precision("auto", cuda) == "fp32"  # no fp16 without loss scaling in A3C's backward
+    assert device_precision("bf16", cuda) == "bf16"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
+    assert device_precision("auto", cuda) == "auto"
+    assert device_precision("auto", torch.device("cpu")) == "auto"
+
+
 @no_cuda
-@pytest.mark.parametrize("verb", ["evaluate", "pretrain", "visualize", "build-dataset"])
+@pytest.mark.parametrize("verb", ["evaluate", "pretrain", "visualize", "build-dataset", "finetune"])
 def test_cli_refuses_a_missing_gpu_in_one_line(verb, synthetic_dataset, tmp_path, capsys):
     argv = {
         "evaluate": ["evaluate", "--dataset", str(synthetic_dataset), "--agent", "random"],
@@ -98,11 +125,12 @@ def test_cli_refuses_a_missing_gpu_in_one_line(verb, synthetic_dataset, tmp_path
         "visualize": ["visualize", "--dataset", str(synthetic_dataset), "--checkpoint", str(synthetic_dataset),
                       "--out", str(tmp_path / "v")],
         "build-dataset": ["build-dataset", "--preset", "smoke", "--out", str(tmp_path / "b.h5")],
+        "finetune": ["finetune", "--dataset", str(synthetic_dataset), "--out", str(tmp_path / "f"), "--workers", "1"],
     }[verb]
     assert main([*argv, "--device", "cuda"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "device 'cuda' is not available" in err[0], err
-    assert not (tmp_path / "p").exists() and not (tmp_path / "b.h5").exists()
+    assert not any((tmp_path / name).exists() for name in ("p", "b.h5", "f"))
 
 
 # ---------------------------------------------------------------------- CUDA (skipped without it)
@@ -145,3 +173,58 @@ def test_backbone_on_cuda_matches_the_cpu():
     l3g, l4g = Backbone("random", 0, "cuda:0")(rgb)
     np.testing.assert_allclose(l3g, l3c, rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(l4g, l4c, rtol=1e-3, atol=1e-3)
+
+
+def _on(rollouts, device):
+    """Rollouts with their tensors (LSTM states, representations) on ``device``."""
+    import dataclasses
+
+    return [dataclasses.replace(r, reps=r.reps.to(device),
+                                state=None if r.state is None else tuple(t.to(device) for t in r.state))
+            for r in rollouts]
+
+
+@requires_cuda
+@pytest.mark.parametrize("fast", [True, False])
+def test_a3c_update_on_cuda_matches_the_cpu(synthetic_dataset, fast):
+    """One A3C update of the same rollouts by a CPU and a CUDA worker: the same loss and flat
+    gradient (fp32, up to float summation order), handed to the host Adam."""
+    from rl.config import FinetuneConfig
+    from rl.rollout import VecActor
+    from rl.shared_adam import FlatParameters, SharedAdam
+    from rl.update import LocalModels, update
+    from toolkit.env import OfflineNavEnv
+    from toolkit.models import ModelConfig, build_model
+    from toolkit.offline.dataset import open_dataset
+
+    ds = open_dataset(synthetic_dataset, splits=("train", "val"))
+    cfg = ModelConfig.for_dataset(ds, hidden=32, d_model=32, ffn_dim=32, bc_hidden=32, precision="fp32")
+    fcfg = FinetuneConfig(dataset="x", extractor_chunk=3)
+    optimizers = [SharedAdam(FlatParameters(build_model(cfg, seed=0), share=True), lr=1e-3).share_memory()
+                  for _ in range(2)]
+    cpu = LocalModels(cfg, "fp32", "fp32", fast=fast)
+    gpu = LocalModels(cfg, "fp32", "fp32", fast=fast, device=torch.device("cuda", 0))
+    assert gpu.flat.data.is_cuda and not optimizers[1].flat.is_cuda
+    envs = [OfflineNavEnv(ds, "train", copy_observations=False) for _ in range(2)]
+    actor = VecActor(cpu.act, ds, envs, seed=3)
+    for _ in range(2):
+        cpu.sync(optimizers[0].flat.detach())
+        gpu.sync(optimizers[1].flat.detach())
+        rollouts, _ = actor.rollout(5)
+        want = update(cpu, optimizers[0], ds, rollouts, fcfg)
+        got = update(gpu, optimizers[1], ds, _on(rollouts, gpu.device), fcfg)
+        assert got["loss"] == pytest.approx(want["loss"], rel=1e-4)
+        torch.testing.assert_close(gpu.flat.grad.cpu(), cpu.flat.grad, rtol=1e-3, atol=1e-5)
+        torch.testing.assert_close(optimizers[1].flat.detach(), optimizers[0].flat.detach(), rtol=1e-3, atol=1e-5)
+
+
+@requires_cuda
+def test_finetune_on_cuda(synthetic_dataset, tmp_path):
+    import json
+
+    out = tmp_path / "ft"
+    rc = main(["finetune", "--dataset", str(synthetic_dataset), "--out", str(out), "--workers", "1",
+               "--episodes", "6", "--eval-every", "3", "--eval-episodes", "4", "--device", "cuda"])
+    assert rc == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["devices"] == ["cuda:0"] and results["episodes"] >= 6
