@@ -169,6 +169,32 @@ def test_features_read_from_the_file_equal_the_loaded_ones(synthetic_dataset, mo
         open_dataset(synthetic_dataset, features="gpu")
 
 
+def test_file_rows_read_runs_and_keep_the_recent_rows(synthetic_dataset, monkeypatch):
+    """Scattered, repeated, consecutive and padded-shape requests equal the in-memory rows,
+    through the recent-rows cache and its eviction; rows read once are not read again."""
+    memory = open_dataset(synthetic_dataset, features="memory").features
+    rows = open_dataset(synthetic_dataset, features="file").features
+    rows.recent_rows = 8  # smaller than most requests: eviction on every call
+    reads = []
+    real_read = rows._read
+    monkeypatch.setattr(rows, "_read", lambda sets, states: reads.append(len(states)) or real_read(sets, states))
+    rng = np.random.default_rng(0)
+    n = len(memory)
+    for trial in range(60):
+        k = int(rng.integers(1, 30))
+        ids = rng.integers(0, n, k) if trial % 2 else np.clip(int(rng.integers(0, n)) + np.arange(k), 0, n - 1)
+        ids = ids.reshape(-1, 1) if trial % 3 == 0 else ids
+        np.testing.assert_array_equal(rows[ids], memory[ids])
+    assert len(rows._recent) == 8
+    kept = np.array(list(rows._recent))
+    reads.clear()
+    np.testing.assert_array_equal(rows[kept[::-1]], memory[kept[::-1]])
+    assert reads == []  # all from the recent rows
+    got = rows[kept]
+    got[:] = 0  # the caller's copy: the cache is untouched
+    np.testing.assert_array_equal(rows[kept], memory[kept])
+
+
 def _die(job):
     import os
 

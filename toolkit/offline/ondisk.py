@@ -6,16 +6,28 @@ The backbone maps are most of a dataset's bytes (16 KB a state at 128 px): a
 scene's dataset in the file, one sorted read per scene. Each process opens the file itself
 (a spawned worker reopens it on first use), so workers share nothing but the file and the
 page cache.
+
+Two things keep the reads cheap (``benchmarks/bench_rl.py`` with ``CRGNAV_FEATURES=file``):
+
+- the requested states of a scene are read as runs of consecutive rows, one slice each:
+  h5py's fancy indexing with a list of scattered rows costs several times as much per row;
+- each process keeps the rows it read last (``RECENT_BYTES``, 8 MB: about 500 states at
+  128 px). Acting reads a window of L frames per step, L - 1 of which the previous step
+  read, and an A3C update recomputes the steps its worker has just played, so most rows
+  come from there.
 """
 
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 
 import h5py
 import numpy as np
 
 CHUNK_CACHE_BYTES = 64 * 1024
+RECENT_BYTES = 8 * 1024 * 1024
+RUN_GAP = 2  # rows this close are read in one slice (the rows between come along)
 
 
 class FileRows:
@@ -26,8 +38,11 @@ class FileRows:
         self.path, self.name, self.scene_ids = str(path), name, list(scene_ids)
         self.offsets = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
         self.row_shape, self._dtype = tuple(row_shape), np.dtype(dtype)
+        row_bytes = max(1, int(np.prod(self.row_shape, dtype=np.int64)) * self._dtype.itemsize)
+        self.recent_rows = max(64, RECENT_BYTES // row_bytes)
         self._file: h5py.File | None = None
         self._pid = -1
+        self._recent: OrderedDict[int, np.ndarray] = OrderedDict()  # state -> row, oldest first
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -46,6 +61,7 @@ class FileRows:
 
     def _datasets(self) -> list[h5py.Dataset]:
         if self._file is None or self._pid != os.getpid():
+            self._recent = OrderedDict()  # a forked worker starts its own
             # a small chunk cache: reads are random, and h5py's default (1 MB per open
             # dataset) would grow to a megabyte per scene in every worker
             self._file = h5py.File(self.path, "r", rdcc_nbytes=CHUNK_CACHE_BYTES)
@@ -58,15 +74,40 @@ class FileRows:
         flat = states.reshape(-1)
         if len(flat) and (flat.min() < 0 or flat.max() >= len(self)):
             raise IndexError(f"state ids outside 0..{len(self) - 1}")
-        out = np.empty((len(flat), *self.row_shape), self._dtype)
-        scene = np.searchsorted(self.offsets, flat, side="right") - 1
         datasets = self._datasets()
+        wanted, inverse = np.unique(flat, return_inverse=True)
+        rows = np.empty((len(wanted), *self.row_shape), self._dtype)
+        recent, missing = self._recent, []
+        for k, state in enumerate(wanted.tolist()):
+            row = recent.get(state)
+            if row is None:
+                missing.append(k)
+            else:
+                rows[k] = row
+                recent.move_to_end(state)
+        if missing:
+            read = self._read(datasets, wanted[missing])
+            rows[missing] = read
+            for state, row in zip(wanted[missing].tolist(), read, strict=True):
+                recent[state] = row.copy()  # its own bytes: a view would keep all of ``read`` alive
+            while len(recent) > self.recent_rows:
+                recent.popitem(last=False)
+        return rows[inverse].reshape(*states.shape, *self.row_shape)
+
+    def _read(self, datasets: list[h5py.Dataset], states: np.ndarray) -> np.ndarray:
+        """Rows of the increasing global ``states`` from the file: per scene, one slice per run
+        of nearby rows."""
+        out = np.empty((len(states), *self.row_shape), self._dtype)
+        scene = np.searchsorted(self.offsets, states, side="right") - 1
         for i in np.unique(scene):
-            where = np.flatnonzero(scene == i)
-            local = flat[where] - self.offsets[i]
-            wanted, inverse = np.unique(local, return_inverse=True)
-            out[where] = datasets[i][wanted][inverse]  # h5py reads increasing indices
-        return out.reshape(*states.shape, *self.row_shape)
+            where = np.flatnonzero(scene == i)  # increasing: states are sorted
+            local = states[where] - self.offsets[i]
+            starts = np.concatenate([[0], np.flatnonzero(np.diff(local) > RUN_GAP) + 1])
+            for a, b in zip(starts, [*starts[1:], len(local)], strict=True):
+                first, last = int(local[a]), int(local[b - 1])
+                block = datasets[i][first : last + 1]
+                out[where[a:b]] = block[local[a:b] - first]
+        return out
 
     def dense(self) -> np.ndarray:
         return np.concatenate([d[()] for d in self._datasets()]) if self.scene_ids else \
@@ -74,6 +115,6 @@ class FileRows:
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        state["_file"], state["_pid"] = None, -1
+        state["_file"], state["_pid"], state["_recent"] = None, -1, OrderedDict()
         state.pop("_sets", None)
         return state
