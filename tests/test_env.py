@@ -255,3 +255,21 @@ def test_shared_dataset_works_in_a_spawned_child(synthetic_dataset):
 
 def test_shared_dataset_passed_as_process_args(synthetic_dataset):
     _spawn_and_check(open_dataset(synthetic_dataset).share_memory(), via_args=True)
+
+
+def test_envs_of_one_process_share_one_start_pool(synthetic_dataset):
+    import pickle
+
+    from toolkit.env import OfflineNavEnv
+    from toolkit.offline.dataset import open_dataset
+
+    ds = open_dataset(synthetic_dataset, splits=("train",))
+    envs = [OfflineNavEnv(ds, "train") for _ in range(3)]
+    assert envs[0]._pool is envs[1]._pool is envs[2]._pool is ds.start_pool("train")
+    starts = envs[0]._pool[0][1][0][1]
+    assert not starts.flags.writeable
+    copy = pickle.loads(pickle.dumps(ds))  # a worker computes its own
+    assert copy._pools == {}
+    fresh = copy.start_pool("train")
+    assert [(i, [(t, a.tolist()) for t, a in p]) for i, p in fresh] == \
+        [(i, [(t, a.tolist()) for t, a in p]) for i, p in ds.start_pool("train")]

@@ -65,6 +65,7 @@ class OfflineDataset:
     episodes: dict[str, np.ndarray] = field(default_factory=dict)  # split -> (E, 4) int64
     # episode columns: scene index, start (global id), target category, L_opt
     _tensors: dict = field(default_factory=dict, repr=False)  # shared-memory backing, if any
+    _pools: dict = field(default_factory=dict, repr=False, compare=False)  # split -> start_pool(split)
 
     # ------------------------------------------------------------------ queries
     @property
@@ -109,7 +110,11 @@ class OfflineDataset:
 
         A target category with a goal in the scene, starts by
         :func:`toolkit.offline.graph.episode_starts`. Scenes without any such pair are left out.
+        Computed once per split and process, and shared by every env of the process (an A3C
+        worker's 8 envs would otherwise hold 8 copies: 3.4 MB each on 96 rooms); read-only.
         """
+        if split in self._pools:
+            return self._pools[split]
         from toolkit.offline.graph import episode_starts
 
         pool = []
@@ -119,9 +124,12 @@ class OfflineDataset:
             for t in self.targets(i):
                 starts = episode_starts(self.states[s.offset : s.stop], self.distance[s.offset : s.stop, t])
                 if len(starts):
-                    pairs.append((int(t), starts + s.offset))
+                    ids = starts + s.offset
+                    ids.flags.writeable = False
+                    pairs.append((int(t), ids))
             if pairs:
                 pool.append((i, pairs))
+        self._pools[split] = pool
         return pool
 
     def graph(self, scene_index: int):
@@ -170,6 +178,7 @@ class OfflineDataset:
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
+        state["_pools"] = {}  # each process computes its own, once
         if self._tensors:  # shared: send the tensors (handles), not the bytes of the views
             for name in self._tensors:
                 if name.startswith("episodes/"):
