@@ -67,3 +67,33 @@ def test_a_missing_dataset_is_one_line_and_status_2(tmp_path, capsys):
     assert paper_tables.main(["--dataset", str(tmp_path / "nope.h5"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not found" in err[0]
+
+
+def test_room_scale_report_has_a_row_per_rooms_model_and_training(synthetic_dataset, tmp_path):
+    import shutil
+
+    import room_scale
+
+    small, big = tmp_path / "standard-a.h5", tmp_path / "standard-b.h5"
+    shutil.copy(synthetic_dataset, small)
+    shutil.copy(synthetic_dataset, big)
+    out = tmp_path / "study"
+    for dataset, sr in ((small, 0.3), (big, 0.5)):
+        _score(out / dataset.stem / "seed0" / "eval" / "bc-full.json", sr, sr / 2)
+        _score(out / dataset.stem / "seed0" / "eval" / "bc-detection.json", sr - 0.1, sr / 3)
+    _score(out / big.stem / "seed0" / "eval" / "a3c-full.json", 0.6, 0.4)  # A3C only on the bigger one
+    (out / big.stem / "campaign.jsonl").write_text(
+        json.dumps({"stage": "pretrain full seed 0", "minutes": 12.5, "exit": 0}) + "\n"
+        + json.dumps({"stage": "finetune full seed 0", "minutes": 3.5, "exit": 0}) + "\n")
+    rows = room_scale.collect(out, [small, big], ["full", "detection"], 0)
+    room_scale.write_report(out, rows)
+    rooms = room_scale.train_rooms(small)
+    assert [(r["job"], r["training"], r["sr"]) for r in rows] == [
+        ("detection", "BC + DAgger", pytest.approx(0.2)), ("detection", "BC + DAgger", pytest.approx(0.4)),
+        ("full", "BC + DAgger", 0.3), ("full", "BC + DAgger", 0.5), ("full", "+ A3C", 0.6)]
+    assert rooms > 0 and all(r["train_rooms"] == rooms for r in rows)
+    text = (out / "room_scale.md").read_text()
+    assert f"| {rooms} | CRG-TSR | + A3C | 60.0 (0.0) | 0.400 (0.000) | 30.0 | 0.200 | 3.5 | - |" in text
+    assert f"| {rooms} | CRG-TSR | BC + DAgger | 50.0 (0.0) | 0.250 (0.000) | 25.0 | 0.125 | 12.5 | - |" in text
+    assert json.loads((out / "room_scale.json").read_text()) == json.loads(json.dumps(rows))
+    assert (out / "room_scale.png").stat().st_size > 0
