@@ -307,12 +307,27 @@ def _load(fh, path, attrs, splits, load_observations, features="memory") -> Offl
         offset += n
 
     def cat(name: str, dtype=None) -> np.ndarray:
-        parts = [g[name][()] for g in groups]
-        if not parts:
+        """The scenes' ``name`` arrays end to end, each read straight into its rows of one
+        preallocated array (concatenating read copies would need twice the features' bytes)."""
+        if not groups:
             dims = schema.file_dims(attrs)
             dt, template = {**schema.STATE_DATASETS, **schema.OPTIONAL_STATE_DATASETS}[name]
             return np.zeros((0, *schema.resolve_shape(template, dims)), dtype=dtype or dt)
-        return np.concatenate(parts).astype(dtype, copy=False) if dtype else np.concatenate(parts)
+        sets = [g[name] for g in groups]
+        row = sets[0].shape[1:]
+        for g, d in zip(groups, sets, strict=True):
+            if d.shape[1:] != row:
+                raise ValueError(f"{name} of {g.name} has rows of shape {d.shape[1:]}, the first scene's {row}")
+        out = np.empty((sum(d.shape[0] for d in sets), *row), dtype=dtype or sets[0].dtype)
+        at = 0
+        for d in sets:
+            n = d.shape[0]
+            if n and d.dtype == out.dtype:
+                d.read_direct(out, dest_sel=np.s_[at : at + n])
+            elif n:
+                out[at : at + n] = d[()]
+            at += n
+        return out
 
     transitions = cat("transitions", np.int64)
     scene_of_state = np.zeros(offset, dtype=np.int32)
