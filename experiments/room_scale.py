@@ -58,11 +58,16 @@ def stage_minutes(folder: Path) -> dict[str, float]:
 
 
 def logged_minutes(run: Path) -> float | None:
-    """A training run's own wall time: the sum of its log rows' ``seconds``."""
+    """A training run's own wall time from its log: the sum of the rows' ``seconds``
+    (pretraining's epochs), else the span of their ``time`` stamps (fine-tuning's)."""
     log = run / "log.jsonl"
     if not log.exists():
         return None
-    return sum(json.loads(line).get("seconds", 0.0) for line in log.read_text().splitlines()) / 60
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    if any("seconds" in r for r in rows):
+        return sum(r.get("seconds", 0.0) for r in rows) / 60
+    times = [r["time"] for r in rows if "time" in r]
+    return (max(times) - min(times)) / 60 if times else None
 
 
 TRAINING = {"bc": "BC + DAgger", "a3c": "+ A3C"}

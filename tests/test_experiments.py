@@ -85,12 +85,19 @@ def test_room_scale_report_has_a_row_per_rooms_model_and_training(synthetic_data
     (out / big.stem / "campaign.jsonl").write_text(
         json.dumps({"stage": "pretrain full seed 0", "minutes": 12.5, "exit": 0}) + "\n"
         + json.dumps({"stage": "finetune full seed 0", "minutes": 3.5, "exit": 0}) + "\n")
+    # a run without a campaign entry: its minutes from its own log's time stamps
+    _score(out / small.stem / "seed0" / "eval" / "a3c-full.json", 0.55, 0.35)
+    ft = out / small.stem / "seed0" / "finetune" / "full"
+    ft.mkdir(parents=True)
+    (ft / "log.jsonl").write_text(json.dumps({"kind": "val", "time": 1000.0}) + "\n"
+                                  + json.dumps({"kind": "train", "time": 1120.0}) + "\n")
     rows = room_scale.collect(out, [small, big], ["full", "detection"], 0)
     room_scale.write_report(out, rows)
     rooms = room_scale.train_rooms(small)
     assert [(r["job"], r["training"], r["sr"]) for r in rows] == [
         ("detection", "BC + DAgger", pytest.approx(0.2)), ("detection", "BC + DAgger", pytest.approx(0.4)),
-        ("full", "BC + DAgger", 0.3), ("full", "BC + DAgger", 0.5), ("full", "+ A3C", 0.6)]
+        ("full", "BC + DAgger", 0.3), ("full", "BC + DAgger", 0.5), ("full", "+ A3C", 0.55), ("full", "+ A3C", 0.6)]
+    assert rows[4]["train_minutes"] == pytest.approx(2.0)
     assert rooms > 0 and all(r["train_rooms"] == rooms for r in rows)
     text = (out / "room_scale.md").read_text()
     assert f"| {rooms} | CRG-TSR | + A3C | 60.0 (0.0) | 0.400 (0.000) | 30.0 | 0.200 | 3.5 | - |" in text
