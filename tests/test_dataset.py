@@ -236,3 +236,16 @@ def test_build_bad_input_is_one_line(argv, tmp_path, capsys):
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "o.h5").exists()
+
+
+def test_the_finite_check_finds_the_first_bad_state_block_by_block(monkeypatch):
+    from toolkit.offline import validate
+
+    monkeypatch.setattr(validate, "FINITE_CHECK_BYTES", 3 * 8)  # 3 rows of 8 values per block
+    array = np.zeros((10, 2, 4), np.float16)
+    assert validate._first_non_finite_state(array) is None
+    array[7, 1, 2] = np.inf
+    array[8, 0, 0] = np.nan
+    assert validate._first_non_finite_state(array) == 7
+    array[1, 0, 3] = np.nan
+    assert validate._first_non_finite_state(array) == 1

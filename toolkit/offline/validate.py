@@ -142,6 +142,10 @@ def check_loaded(ds) -> None:
                               f"(toolkit inspect lists every problem)")
 
 
+FINITE_CHECK_BYTES = 32 * 1024 * 1024  # the finite check's boolean mask per block (a whole-array mask of
+# 128-px maps would be half their bytes again: 1.4 GB for 96 rooms)
+
+
 def _first_non_finite_state(array) -> int | None:
     """The first state with a non-finite value in an in-memory array (dense, or packed rows);
     maps read from the file on demand are checked by ``gather`` as they are read."""
@@ -155,5 +159,10 @@ def _first_non_finite_state(array) -> int | None:
         return int(states[0]) if len(states) else None
     if not isinstance(array, np.ndarray) or not array.size:
         return None
-    bad = np.flatnonzero(~np.isfinite(array.reshape(len(array), -1)).all(axis=1))
-    return int(bad[0]) if len(bad) else None
+    flat = array.reshape(len(array), -1)
+    block = max(1, FINITE_CHECK_BYTES // max(1, flat.shape[1]))  # the mask of a block, not of the array
+    for start in range(0, len(flat), block):
+        ok = np.isfinite(flat[start : start + block]).all(axis=1)
+        if not ok.all():
+            return start + int(np.flatnonzero(~ok)[0])
+    return None
