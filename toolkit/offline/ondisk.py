@@ -3,7 +3,7 @@
 The backbone maps are most of a dataset's bytes (16 KB a state at 128 px): a
 1,000-room dataset holds about 26 GB of them. :class:`FileRows` reads like the in-memory
 (S, ...) array (``rows[states]`` returns a copy), but reads the requested states from each
-scene's dataset in the file, one sorted read per scene. Each process opens the file itself
+scene's dataset in the file (below: how). Each process opens the file itself
 (a spawned worker reopens it on first use), so workers share nothing but the file and the
 page cache.
 
