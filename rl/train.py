@@ -45,6 +45,7 @@ the last good checkpoint, and the exit status is 1.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import sys
@@ -309,6 +310,58 @@ class Trainer:
                 or (steps is not None and self.counters["steps"] >= steps))
 
 
+class DeferredInterrupt:
+    """Ctrl-C that never lands inside a read of the workers' queue.
+
+    A KeyboardInterrupt raised between a message's header and its body leaves the pipe in
+    the middle of a message, and every later read then waits for bytes that never come: the
+    run hangs instead of saving. While :meth:`reading`, SIGINT is only recorded and raised as
+    KeyboardInterrupt once the read is over; after :meth:`ignore` (the shutdown has begun) it
+    is dropped. Outside the main thread (no signal handlers there) nothing changes.
+    """
+
+    def __init__(self) -> None:
+        self._reading = self._pending = self._ignored = False
+        self._previous = None
+
+    def __enter__(self) -> DeferredInterrupt:
+        import signal
+
+        try:
+            self._previous = signal.signal(signal.SIGINT, self._handler)
+        except ValueError:  # not the main thread
+            self._previous = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+    def _handler(self, signum, frame) -> None:
+        if self._ignored:
+            return
+        if self._reading:
+            self._pending = True
+            return
+        raise KeyboardInterrupt
+
+    def ignore(self) -> None:
+        self._ignored = True
+
+    @contextlib.contextmanager
+    def reading(self):
+        self._reading = True
+        try:
+            yield
+        finally:
+            self._reading = False
+            if self._pending and not self._ignored:
+                self._pending = False
+                raise KeyboardInterrupt
+
+
 def _start_ignoring_sigint(procs) -> None:
     """Start the workers with SIGINT ignored (inherited across exec, kept by Python), so a
     Ctrl-C reaches only the main process, which stops them in order."""
@@ -357,8 +410,6 @@ def finetune(cfg: FinetuneConfig) -> int:
 
 
 def _finetune(cfg: FinetuneConfig) -> int:
-    import contextlib
-
     from toolkit import distributed
     from toolkit.locking import claimed_folder
 
@@ -452,9 +503,11 @@ def _finetune_rank(cfg: FinetuneConfig, here) -> int:
         import queue as queue_module
 
         try:
-            handle(queue.get(timeout=timeout))
+            with interrupt.reading():
+                msg = queue.get(timeout=timeout)
         except queue_module.Empty:
             return
+        handle(msg)
 
     def check_alive() -> None:
         for rank, p in enumerate(procs):
@@ -474,7 +527,8 @@ def _finetune_rank(cfg: FinetuneConfig, here) -> int:
                 if drain:
                     poll(0.1)
                 else:
-                    queue.get(timeout=0.1)
+                    with interrupt.reading():
+                        queue.get(timeout=0.1)
             except WorkerDied:
                 pass
             except Exception:  # noqa: BLE001 - draining only
@@ -484,6 +538,7 @@ def _finetune_rank(cfg: FinetuneConfig, here) -> int:
                 p.terminate()
             p.join(timeout=5)
 
+    interrupt = DeferredInterrupt().__enter__()  # the previous SIGINT handler comes back in the finally
     try:
         while not trainer.done() and len(exited) < len(procs):
             poll(0.25)
@@ -529,6 +584,7 @@ def _finetune_rank(cfg: FinetuneConfig, here) -> int:
               f"is the last good checkpoint", file=sys.stderr)
         status = 1
     except KeyboardInterrupt:
+        interrupt.ignore()  # a second Ctrl-C must not cut the shutdown short
         bar.close()
         stop_workers(drain=True)
         curves.flush(dict(trainer.counters))
@@ -539,4 +595,5 @@ def _finetune_rank(cfg: FinetuneConfig, here) -> int:
         status = 130
     finally:
         curves.close()
+        interrupt.__exit__()
     return status

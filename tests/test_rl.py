@@ -570,3 +570,27 @@ def test_a3c_learns_on_the_synthetic_dataset(synthetic_dataset, tmp_path):
     sr = [r["sr"] for r in _rows(out) if r["kind"] == "val"]
     assert len(sr) >= 8 and sr[0] <= 0.1, sr
     assert max(sr) >= 0.2 and sum(sr[-5:]) / 5 >= sr[0] + 0.08, sr
+
+
+def test_ctrl_c_waits_for_a_queue_read_to_finish():
+    """A SIGINT during a read of the workers' queue is raised once the read is over (never
+    halfway through a message); outside a read at once; after ignore() not at all."""
+    from rl.train import DeferredInterrupt
+
+    previous = signal.getsignal(signal.SIGINT)
+    with DeferredInterrupt() as interrupt:
+        done = []
+        with pytest.raises(KeyboardInterrupt):
+            with interrupt.reading():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)  # the handler has run by now, and raised nothing
+                done.append("read")
+        assert done == ["read"]
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+        interrupt.ignore()
+        with interrupt.reading():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+    assert signal.getsignal(signal.SIGINT) is previous
