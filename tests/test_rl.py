@@ -580,11 +580,10 @@ def test_ctrl_c_waits_for_a_queue_read_to_finish():
     previous = signal.getsignal(signal.SIGINT)
     with DeferredInterrupt() as interrupt:
         done = []
-        with pytest.raises(KeyboardInterrupt):
-            with interrupt.reading():
-                os.kill(os.getpid(), signal.SIGINT)
-                time.sleep(0.05)  # the handler has run by now, and raised nothing
-                done.append("read")
+        with pytest.raises(KeyboardInterrupt), interrupt.reading():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # the handler has run by now, and raised nothing
+            done.append("read")
         assert done == ["read"]
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
