@@ -345,6 +345,48 @@ def test_import_continues_after_a_failed_scene(synthetic, synthetic_export, tmp_
     assert not (tmp_path / "back.h5.parts").exists()
 
 
+@pytest.mark.parametrize("scene_id", ["../../evil", "ABSOLUTE", 5, "a/b", "", ".hidden"])
+def test_a_scene_id_from_a_file_is_never_a_path(scene_id, synthetic_export, tmp_path, capsys):
+    """crgnav_scene.json's scene_id names the part file: anything but the schema's id rule is
+    refused before a file is written (a "../../evil" id wrote two folders up, an absolute
+    one where it pointed, an integer one was re-imported on every rerun)."""
+    import json
+    import shutil
+
+    data = tmp_path / "a" / "b" / "data"
+    shutil.copytree(synthetic_export, data)
+    if scene_id == "ABSOLUTE":
+        scene_id = str(tmp_path / "victim")
+    info_path = data / "FloorPlan21" / "crgnav_scene.json"
+    info = json.loads(info_path.read_text())
+    info["scene_id"] = scene_id
+    info_path.write_text(json.dumps(info))
+    out = tmp_path / "a" / "b" / "out" / "back.h5"
+    before = sorted(p for p in tmp_path.rglob("*") if p.is_file())
+    assert main(["import-ai2thor", str(data), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is not a scene id" in err and "FloorPlan21" in err, err
+    assert sorted(p for p in tmp_path.rglob("*") if p.is_file()) == before  # nothing written anywhere
+    assert not out.parent.exists()
+
+
+def test_two_scene_folders_with_one_id_are_refused(synthetic_export, tmp_path, capsys):
+    import json
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(synthetic_export, data)
+    first = json.loads((data / "FloorPlan21" / "crgnav_scene.json").read_text())["scene_id"]
+    info_path = data / "FloorPlan221" / "crgnav_scene.json"
+    info = json.loads(info_path.read_text())
+    info["scene_id"] = first
+    info_path.write_text(json.dumps(info))
+    assert main(["import-ai2thor", str(data), "--out", str(tmp_path / "x.h5"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"both hold scene {first!r}" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "x.h5.parts").exists()
+
+
 def test_reference_style_loader_reads_an_export(synthetic, synthetic_export):
     """A few lines of plain networkx / h5py / json / pickle, the way the reference agents read
     a scene: replay each val episode's optimal actions with the controller's neighbour test

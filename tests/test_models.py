@@ -268,9 +268,11 @@ def test_lstm_sequence_gradients_equal_stepping():
         assert b.grad is buf and torch.allclose(a.grad, b.grad, atol=1e-5, rtol=1e-4)
 
 
-def test_full_model_overfits_tiny_batch():
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_full_model_overfits_tiny_batch(precision):
+    """On each numeric path (forced: ``auto`` would pick one by the CPU)."""
     torch.manual_seed(0)
-    cfg = cfg_of()
+    cfg = cfg_of(precision=precision)
     model = build_model(cfg, seed=0)
     obs = make_obs(cfg, 16, 1, seed=5)
     labels = torch.randint(0, NUM_ACTIONS, (16, 1))

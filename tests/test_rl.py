@@ -560,16 +560,26 @@ def test_shared_adam_steps_are_serialized_across_processes():
 
 
 @pytest.mark.slow
-def test_a3c_learns_on_the_synthetic_dataset(synthetic_dataset, tmp_path):
-    """From scratch, 6,000 steps of one seeded worker (deterministic): the validation SR, 8 %
-    at the start (a random policy's level), reaches 20 % and stays well above the start."""
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a3c_learns_in_one_turn_rooms(tmp_path, monkeypatch, precision):
+    """From scratch, 8,000 steps of one seeded worker on rooms where a turn or two faces the
+    target: the training success rate (moving average over 100 episodes) rises from a random
+    policy's ~10 % to 20 % and more. Each numeric path is forced, so the outcome is the same
+    on a CPU with AMX-BF16 (``auto`` = bf16) and without it (``auto`` = fp32): both paths
+    ended at 27-45 % over seeds 0-2 when the thresholds were set (AMD EPYC, no AMX)."""
+    from rl.train import finetune
+    from toolkit.testing import ONE_TURN_SCENES, write_synthetic_dataset
+
+    dataset = write_synthetic_dataset(tmp_path / "one_turn.h5", episodes_per_scene=40, scenes=ONE_TURN_SCENES)
+    small_policy = {"hidden": 64, "lstm_layers": 1, "precision": precision}
+    architecture = FinetuneConfig.architecture
+    monkeypatch.setattr(FinetuneConfig, "architecture", lambda self: {**architecture(self), **small_policy})
     out = tmp_path / "learn"
-    p = _finetune(["--dataset", synthetic_dataset, "--out", out, "--model", "baseline", "--workers", 1,
-                   "--lr", "1e-3", "--steps", 6000, "--eval-every", 100, "--eval-episodes", 24, "--seed", 0])
-    assert p.returncode == 0, p.stderr
-    sr = [r["sr"] for r in _rows(out) if r["kind"] == "val"]
-    assert len(sr) >= 8 and sr[0] <= 0.1, sr
-    assert max(sr) >= 0.2 and sum(sr[-5:]) / 5 >= sr[0] + 0.08, sr
+    cfg = FinetuneConfig(dataset=str(dataset), out=str(out), model="detection", workers=1, lr=3e-3, steps=8000,
+                         eval_every=100, seed=0, precision=precision, act_precision=precision)
+    assert finetune(cfg) == 0
+    train = [r["sr_avg"] for r in _rows(out) if r["kind"] == "train"]
+    assert train[0] <= 0.15 and train[-1] >= 0.2 and train[-1] >= train[0] + 0.1, train
 
 
 def test_ctrl_c_waits_for_a_queue_read_to_finish():

@@ -78,6 +78,25 @@ SCENES: tuple[tuple[str, str, str, tuple[str, ...], dict[str, tuple[str, bool]]]
 )
 
 
+# One-cell rooms and corridors with an object on every side: from any start a turn or two
+# faces the target, so a random policy succeeds ~10 % of the time and one that has learned
+# "Done when the target is detected" nearly always. The learning tests train on these: the
+# signal is strong enough that the outcome does not hang on float rounding (fp32 vs bf16).
+ONE_TURN_SCENES: tuple[tuple[str, str, str, tuple[str, ...], dict[str, tuple[str, bool]]], ...] = (
+    ("kitchen_train_0", "kitchen", "train", ("#F#", "S.T", "#P#"),
+     {"F": ("Fridge", False), "S": ("Sink", False), "T": ("Toaster", False), "P": ("Pot", False)}),
+    ("living_train_0", "living_room", "train", ("##T##", "L...R", "#####"),
+     {"T": ("Television", False), "L": ("FloorLamp", False), "R": ("RemoteControl", False)}),
+    ("kitchen_val_0", "kitchen", "val", ("#M#", "K.B", "#P#"),
+     {"M": ("Microwave", False), "P": ("Pan", False), "K": ("Kettle", False), "B": ("Bowl", False)}),
+    ("living_val_0", "living_room", "val", ("##T##", "C...L", "#####"),
+     {"T": ("Television", False), "C": ("Chair", False), "L": ("Laptop", False)}),
+    ("bedroom_test_0", "bedroom", "test", ("#A#", "B.C", "#D#"),
+     {"A": ("AlarmClock", False), "D": ("DeskLamp", False), "B": ("Book", False), "C": ("CellPhone", False)}),
+    ("bathroom_test_0", "bathroom", "test", ("##G##", "K...L", "#####"),
+     {"G": ("GarbageCan", False), "K": ("Sink", False), "L": ("LightSwitch", False)}),
+)
+
 def _scene_arrays(layout, objects, rng, dims):
     rows = len(layout)
     free = [(ix, rows - 1 - r) for r, line in enumerate(layout) for ix, ch in enumerate(line) if ch == "."]

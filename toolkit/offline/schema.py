@@ -8,6 +8,7 @@ strings or JSON strings, datasets are plain numeric arrays.
 from __future__ import annotations
 
 import json
+import re
 from typing import Any
 
 import h5py
@@ -22,6 +23,9 @@ SCHEMA_VERSION = 2
 # and accepted as a source when a build, merge or reuse copies scenes into a version 2 file.
 READABLE_VERSIONS = (1, 2)
 SCENES_GROUP = "scenes"
+# A scene id names an HDF5 group and its part file (``OUT.parts/ID.h5``): letters, digits,
+# "_" and "-" only, so an id read from a file can never reach outside a folder.
+SCENE_ID_RULE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,127}")
 COMPLETE_ATTR = "complete"  # set last: a scene group without it is ignored and rebuilt
 
 N = NUM_CATEGORIES
@@ -77,6 +81,17 @@ FILE_ATTRS = (
     "generator_version",
     "crgnav_version",
 )
+
+
+def check_scene_id(value: Any, where: str) -> str:
+    """``value`` if it is a scene id by :data:`SCENE_ID_RULE`; else a ``CrgnavError`` naming
+    ``where`` (the file and field it came from)."""
+    from toolkit.errors import CrgnavError
+
+    if not isinstance(value, str) or not SCENE_ID_RULE.fullmatch(value):
+        raise CrgnavError(f"{where}: {value!r} is not a scene id (a string of letters, digits, "
+                          "'_' and '-', starting with a letter or digit)")
+    return value
 
 
 def resolve_shape(template: tuple[str | int, ...], dims: dict[str, int]) -> tuple[int, ...]:

@@ -18,6 +18,7 @@ import numpy as np
 
 from toolkit.constants import NUM_CATEGORIES, SPLITS
 from toolkit.errors import CrgnavError
+from toolkit.offline import schema
 
 # attribute -> parser; a file attribute that fails its parser is reported, never a traceback
 _ATTR_PARSERS = {
@@ -119,6 +120,7 @@ def check_loaded(ds) -> None:
         if getattr(ds, name).shape[1:] != (NUM_CATEGORIES,):
             raise CrgnavError(f"{path}: {name} has shape {getattr(ds, name).shape}, expected (S, {NUM_CATEGORIES})")
     for s in ds.scenes:
+        schema.check_scene_id(s.scene_id, f"{path}: scene group")
         if s.split not in SPLITS:
             raise CrgnavError(f"{path}: scene {s.scene_id} has unknown split {s.split!r}")
         t = ds.transitions[s.offset : s.stop]

@@ -334,9 +334,8 @@ def read_scene(folder: Path, number: int, fixed: list[dict] | None, cfg: ImportC
 
     spec = {"source": "ai2thor", "scene": scene, "visibility": vis_name, "objects": objects}
     attrs = {"room_type": room_type, "split": split, "seed": number, "spec": json.dumps(spec)}
-    scene_id = scene
+    scene_id = _scene_id(folder)
     if crgnav_scene is not None:  # restore the crgnav scene an export came from
-        scene_id = str(crgnav_scene["scene_id"])
         attrs.update(seed=int(crgnav_scene["seed"]), spec=str(crgnav_scene["spec"]))
     return SceneData(scene_id, attrs, arrays, keys, episodes, report)
 
@@ -440,6 +439,7 @@ def import_dataset(cfg: ImportConfig, out: Path, force: bool = False, progress: 
     data_dir = Path(cfg.data_dir)
     export_info = _export_info(data_dir)
     fixed, files = load_fixed_episodes(Path(cfg.episodes_dir) if cfg.episodes_dir else None)
+    scene_ids_of = scene_ids(data_dir, cfg.scenes)  # checked before anything is written
     out = Path(out)
     parts_dir = out.with_name(out.name + ".parts")
     if force:
@@ -447,11 +447,10 @@ def import_dataset(cfg: ImportConfig, out: Path, force: bool = False, progress: 
     in_out = set(_existing_scenes(out, cfg, force))
     ensure_writable_dir(out)
     parts_dir.mkdir(parents=True, exist_ok=True)
-    scene_ids = {name: _scene_id(data_dir / name) for name in cfg.scenes}
-    parts = finished_parts(parts_dir, set(scene_ids.values()))
-    todo = [n for n in cfg.scenes if scene_ids[n] not in in_out and scene_ids[n] not in parts]
+    parts = finished_parts(parts_dir, set(scene_ids_of.values()))
+    todo = [n for n in cfg.scenes if scene_ids_of[n] not in in_out and scene_ids_of[n] not in parts]
     report: Counter = Counter()
-    report["scene not imported"] = sum(len(v) for k, v in fixed.items() if k not in scene_ids)
+    report["scene not imported"] = sum(len(v) for k, v in fixed.items() if k not in scene_ids_of)
     states = 0
     started = time.perf_counter()
     interrupted = False
@@ -502,13 +501,34 @@ def _existing_scenes(out: Path, cfg: ImportConfig, force: bool) -> list[str]:
 
 
 def _scene_id(folder: Path) -> str:
-    """A scene's id in the dataset: the crgnav scene an export came from, else the folder name."""
+    """A scene's id in the dataset: the crgnav scene an export came from, else the folder name.
+
+    An id read from ``crgnav_scene.json`` is data, never a path: it must pass the schema's
+    id rule (:func:`toolkit.offline.schema.check_scene_id`) or the import stops.
+    """
+    from toolkit.offline.schema import check_scene_id
+
     path = folder / F.CRGNAV_SCENE
-    if path.is_file():
-        info = _read_json(folder, F.CRGNAV_SCENE, folder.name)
-        if isinstance(info, dict) and isinstance(info.get("scene_id"), str):
-            return info["scene_id"]
-    return folder.name
+    if not path.is_file():
+        return check_scene_id(folder.name, f"{folder.name}: the folder name")
+    info = _read_json(folder, F.CRGNAV_SCENE, folder.name)
+    if not isinstance(info, dict) or "scene_id" not in info:
+        raise CrgnavError(f"{path}: not a crgnav scene description (an object with scene_id)")
+    return check_scene_id(info["scene_id"], f"{path}: scene_id")
+
+
+def scene_ids(data_dir: Path, scenes: tuple[str, ...]) -> dict[str, str]:
+    """{folder name: scene id} of the scenes to import; two folders with one id are refused
+    (one would silently replace the other)."""
+    ids: dict[str, str] = {}
+    for name in scenes:
+        sid = _scene_id(data_dir / name)
+        other = next((n for n, s in ids.items() if s == sid), None)
+        if other is not None:
+            raise CrgnavError(f"{data_dir / other} and {data_dir / name} both hold scene {sid!r} "
+                              f"({F.CRGNAV_SCENE}); import them into separate files")
+        ids[name] = sid
+    return ids
 
 
 def _assemble(out: Path, cfg: ImportConfig, export_info: dict | None, parts: dict[str, Path],
