@@ -19,9 +19,10 @@ import numpy as np
 import torch
 from bench_pretrain import extractor_optimizer, optimizer_step  # benchmarks/ is the script's folder
 
-from pretrain.train import action_loss, batch_logits
+from pretrain.losses import action_loss
 from toolkit.constants import NUM_ACTIONS, NUM_CATEGORIES
 from toolkit.models import ModelConfig, build_model
+from toolkit.models.nav import window_heads
 
 
 def devices() -> list[torch.device]:
@@ -60,7 +61,7 @@ def pretrain_rate(dataset, cfg: ModelConfig, device: torch.device, batch: int, s
 
     def step(i: int) -> None:
         mb = slice(i * batch, (i + 1) * batch)
-        logits = batch_logits(model, dataset, windows[mb], targets[mb])
+        logits = window_heads(model, dataset, windows[mb], targets[mb])[0]
         optimizer_step(opt, params, action_loss(logits, optimal[mb], labels[mb], "optimal-set"))
 
     return steps * batch / best_of(step, steps, repeats, device)

@@ -3,7 +3,7 @@
     python benchmarks/bench_distributed.py [--cores 2] [--batch 64] [--steps 10]
 
 The ranks are started as torchrun starts them (its environment variables, one process each)
-and run pretraining's step under DistributedDataParallel (``pretrain.train.ddp_loss``): each
+and run pretraining's step under DistributedDataParallel (``pretrain.losses.ddp_loss``): each
 rank gathers and trains on every N-th sample of the global batch, the gradients are
 all-reduced. ``--cores`` are shared out: 1 rank gets all of them as torch threads, 2 ranks
 half each (and 1 rank on half of them is timed too: what one rank does on its share), so the
@@ -34,7 +34,8 @@ def _rank(rank: int, world: int, port: int, args: argparse.Namespace, threads: i
     from bench_devices import standard_dims_dataset
     from bench_pretrain import extractor_optimizer, optimizer_step
 
-    from pretrain.train import PretrainConfig, ddp_loss, sample_loss
+    from pretrain.config import PretrainConfig
+    from pretrain.losses import ddp_loss, sample_loss
     from pretrain.trajectories import Samples
     from toolkit import distributed
     from toolkit.constants import NUM_ACTIONS, NUM_CATEGORIES
@@ -51,7 +52,7 @@ def _rank(rank: int, world: int, port: int, args: argparse.Namespace, threads: i
     cfg = PretrainConfig(seq_len=4, batch_size=args.batch, loss="expert", goal_weight=0.0)
     model = build_model(ModelConfig.for_dataset(dataset), seed=0)
     params, opt = extractor_optimizer(model)
-    module = ddp_loss(model, cfg, ctx) if ctx.distributed else None
+    module = ddp_loss(model, cfg.loss, cfg.goal_weight, ctx) if ctx.distributed else None
     rng = np.random.default_rng(0)
     total = args.steps * args.batch
     samples = Samples(windows=rng.integers(-1, n, size=(total, 4)), targets=rng.integers(0, NUM_CATEGORIES, total),
@@ -59,7 +60,7 @@ def _rank(rank: int, world: int, port: int, args: argparse.Namespace, threads: i
 
     def step(i: int) -> None:
         mb = np.arange(i * args.batch, (i + 1) * args.batch)[ctx.shard(args.batch)]
-        optimizer_step(opt, params, sample_loss(model, dataset, samples, mb, cfg, module)[0])
+        optimizer_step(opt, params, sample_loss(model, dataset, samples, mb, cfg.loss, cfg.goal_weight, module)[0])
 
     step(0)
     best = float("inf")

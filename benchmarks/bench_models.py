@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from toolkit.models import ModelConfig, Observations, build_model
-from toolkit.models.nav import N, node_features, windows
+from toolkit.models.extractor import N, node_features, windows
 
 
 def synthetic(batch: int, frames: int, cfg: ModelConfig) -> Observations:

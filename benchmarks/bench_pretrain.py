@@ -22,14 +22,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pretrain.train import batch_logits, make_optimizer
+from pretrain.losses import make_optimizer, trained_parameters
 from toolkit.constants import NUM_ACTIONS, NUM_CATEGORIES
 from toolkit.models import ModelConfig, build_model
+from toolkit.models.nav import window_heads
 
 
 def extractor_optimizer(model) -> tuple[list, torch.optim.Optimizer]:
     """Pretraining's parameters (all but the policy, which the stage does not train) and optimizer."""
-    params = [p for n, p in model.named_parameters() if not n.startswith("policy_net.")]
+    params = trained_parameters(model)
     return params, make_optimizer(params, lr=1e-3, weight_decay=0.0)
 
 
@@ -55,7 +56,7 @@ def measure(dataset, cfg: ModelConfig, batch: int, steps: int, repeats: int) -> 
 
     def step(i: int) -> None:
         mb = slice(i * batch, (i + 1) * batch)
-        optimizer_step(opt, params, F.cross_entropy(batch_logits(model, dataset, windows[mb], targets[mb]), labels[mb]))
+        optimizer_step(opt, params, F.cross_entropy(window_heads(model, dataset, windows[mb], targets[mb])[0], labels[mb]))
 
     step(0)
     best = float("inf")

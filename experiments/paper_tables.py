@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from toolkit.cli import main as toolkit_main
-from toolkit.errors import CrgnavError
+from toolkit.errors import CrgnavError, report_errors
 from toolkit.io import append_jsonl, atomic_path, write_json
 from toolkit.metrics import aggregate_runs
 
@@ -324,32 +324,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="A3C worker processes")
     p.add_argument("--tables-only", action="store_true", help="only rewrite tables.md from finished runs")
     args = p.parse_args(argv)
-    try:
-        if not args.dataset.exists():
-            raise CrgnavError(f"dataset {args.dataset} not found (toolkit build-dataset --preset standard)")
-        campaign = Campaign(args.dataset, args.out, BUDGETS[args.budget], args.workers)
-        started = time.perf_counter()
-        all_seeds = sorted({int(p.name[4:]) for p in args.out.glob("seed*") if p.name[4:].isdigit()} | set(args.seeds))
-        if not args.tables_only:
-            for name in args.tables:
-                for seed in args.seeds:
-                    for row in TABLES[name][2]:
-                        campaign.evaluate(seed, row.agent)
-                        write_tables(args.out, all_seeds, list(TABLES))
-        print(write_tables(args.out, all_seeds, list(TABLES)))
-        if args.tables_only:
-            return 0
-        wall = (time.perf_counter() - started) / 60
-        # the whole run, after its stages' lines
-        append_jsonl(args.out / "campaign.jsonl", {"argv": sys.argv[1:], "minutes": round(wall, 2)})
-        print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
+    return report_errors(f"experiments/{Path(__file__).name}", lambda: run(args),
+                         interrupted="interrupted: finished stages are kept; rerun the same command to continue")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.dataset.exists():
+        raise CrgnavError(f"dataset {args.dataset} not found (toolkit build-dataset --preset standard)")
+    campaign = Campaign(args.dataset, args.out, BUDGETS[args.budget], args.workers)
+    started = time.perf_counter()
+    all_seeds = sorted({int(p.name[4:]) for p in args.out.glob("seed*") if p.name[4:].isdigit()} | set(args.seeds))
+    if not args.tables_only:
+        for name in args.tables:
+            for seed in args.seeds:
+                for row in TABLES[name][2]:
+                    campaign.evaluate(seed, row.agent)
+                    write_tables(args.out, all_seeds, list(TABLES))
+    print(write_tables(args.out, all_seeds, list(TABLES)))
+    if args.tables_only:
         return 0
-    except CrgnavError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: finished stages are kept; rerun the same command to continue", file=sys.stderr)
-        return 130
+    wall = (time.perf_counter() - started) / 60
+    # the whole run, after its stages' lines
+    append_jsonl(args.out / "campaign.jsonl", {"argv": sys.argv[1:], "minutes": round(wall, 2)})
+    print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ from paper_tables import (  # run as a script: experiments/ is on sys.path
     row_result,
 )
 
-from toolkit.errors import CrgnavError
+from toolkit.errors import CrgnavError, report_errors
 from toolkit.io import atomic_path, write_json
 
 MODELS = {"full": "CRG-TSR", "baseline": "Baseline", "detection": "Detection-only MLP"}
@@ -156,28 +156,26 @@ def main(argv: list[str] | None = None) -> int:
                         "(after their BC agents)")
     p.add_argument("--report-only", action="store_true", help="only rewrite the report from finished runs")
     args = p.parse_args(argv)
-    try:
-        for dataset in args.datasets:
-            if not dataset.exists():
-                raise CrgnavError(f"dataset {dataset} not found (toolkit build-dataset --preset {dataset.stem})")
-        started = time.perf_counter()
-        if not args.report_only:
-            for job in args.models:  # model by model, so that an interrupted study leaves whole curves
-                for dataset in args.datasets:
-                    campaign = Campaign(dataset, args.out / dataset.stem, BUDGETS[args.budget], workers=2)
-                    for kind in ("bc", "a3c") if args.finetune and job in FINETUNE else ("bc",):
-                        campaign.evaluate(args.seed, f"{kind}:{job}")
-                        write_report(args.out, collect(args.out, args.datasets, args.models, args.seed))
-        write_report(args.out, collect(args.out, args.datasets, args.models, args.seed))
-        print((args.out / "room_scale.md").read_text())
-        print(f"finished in {(time.perf_counter() - started) / 60:.1f} min; {args.out / 'room_scale.md'}")
-        return 0
-    except CrgnavError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: finished stages are kept; rerun the same command to continue", file=sys.stderr)
-        return 130
+    return report_errors(f"experiments/{Path(__file__).name}", lambda: run(args),
+                         interrupted="interrupted: finished stages are kept; rerun the same command to continue")
+
+
+def run(args: argparse.Namespace) -> int:
+    for dataset in args.datasets:
+        if not dataset.exists():
+            raise CrgnavError(f"dataset {dataset} not found (toolkit build-dataset --preset {dataset.stem})")
+    started = time.perf_counter()
+    if not args.report_only:
+        for job in args.models:  # model by model, so that an interrupted study leaves whole curves
+            for dataset in args.datasets:
+                campaign = Campaign(dataset, args.out / dataset.stem, BUDGETS[args.budget], workers=2)
+                for kind in ("bc", "a3c") if args.finetune and job in FINETUNE else ("bc",):
+                    campaign.evaluate(args.seed, f"{kind}:{job}")
+                    write_report(args.out, collect(args.out, args.datasets, args.models, args.seed))
+    write_report(args.out, collect(args.out, args.datasets, args.models, args.seed))
+    print((args.out / "room_scale.md").read_text())
+    print(f"finished in {(time.perf_counter() - started) / 60:.1f} min; {args.out / 'room_scale.md'}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -20,27 +20,13 @@ included, exactly as the evaluator builds them.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from pretrain.trajectories import Samples, sample_episodes
+from pretrain.validation import evaluation_mode
+from toolkit.agents import BCAgent
 from toolkit.constants import TRAIN_MAX_STEPS
 from toolkit.models.inputs import window_ids
 from toolkit.offline.expert import optimal_actions
-
-
-def policy_actions(model, dataset, windows: np.ndarray, targets: np.ndarray, acting: str,
-                   generator: torch.Generator, batch_size: int = 256) -> np.ndarray:
-    """The pretraining head's actions (B,) for windows (B, L), in chunks of ``batch_size``."""
-    from pretrain.train import batch_logits
-    from toolkit.acting import choose_actions
-
-    out = np.empty(len(windows), np.int64)
-    with torch.inference_mode():
-        for i in range(0, len(windows), batch_size):
-            sl = slice(i, i + batch_size)
-            logits = batch_logits(model, dataset, windows[sl], targets[sl])
-            out[sl] = choose_actions(logits, acting, generator)
-    return out
 
 
 def dagger_samples(model, dataset, count: int, seq_len: int, beta: float, seed: list[int],
@@ -54,33 +40,32 @@ def dagger_samples(model, dataset, count: int, seq_len: int, beta: float, seed: 
 
     rng = np.random.default_rng(seed)
     episodes = sample_episodes(dataset, "train", count, rng)
-    generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    policy = BCAgent(model, dataset, acting=acting)
+    policy.reset(episodes[:, 2], int(rng.integers(2**62)))  # its own generator for the draws
     states = episodes[:, 1].copy()
     targets = episodes[:, 2]
     history = [[int(s)] for s in states]
     running = np.ones(count, bool)
     parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (rows, windows, labels)
-    was_training = model.training
-    model.eval()
-    for _ in range(TRAIN_MAX_STEPS):
-        rows = np.flatnonzero(running)
-        reachable = dataset.distance[states[rows], targets[rows]] >= 1
-        running[rows[~reachable]] = False
-        rows = rows[reachable]
-        if not len(rows):
-            break
-        labels = optimal_actions(dataset, states[rows], targets[rows])
-        windows = np.stack([window_ids(history[r], seq_len) for r in rows.tolist()])
-        parts.append((rows, windows, labels))
-        actions = policy_actions(model, dataset, windows, targets[rows], acting, generator)
-        expert = rng.random(len(rows)) < beta
-        actions = np.where(expert, labels, actions)
-        nxt, done, _ = step_states(dataset, states[rows], actions, targets[rows])
-        states[rows] = nxt
-        for r, s in zip(rows[~done].tolist(), nxt[~done].tolist()):
-            history[r].append(s)
-        running[rows[done]] = False
-    model.train(was_training)
+    with evaluation_mode(model):
+        for _ in range(TRAIN_MAX_STEPS):
+            rows = np.flatnonzero(running)
+            reachable = dataset.distance[states[rows], targets[rows]] >= 1
+            running[rows[~reachable]] = False
+            rows = rows[reachable]
+            if not len(rows):
+                break
+            labels = optimal_actions(dataset, states[rows], targets[rows])
+            windows = np.stack([window_ids(history[r], seq_len) for r in rows.tolist()])
+            parts.append((rows, windows, labels))
+            actions = policy.act_on_windows(rows, windows, states[rows], targets[rows], None)
+            expert = rng.random(len(rows)) < beta
+            actions = np.where(expert, labels, actions)
+            nxt, done, _ = step_states(dataset, states[rows], actions, targets[rows])
+            states[rows] = nxt
+            for r, s in zip(rows[~done].tolist(), nxt[~done].tolist()):
+                history[r].append(s)
+            running[rows[done]] = False
     rows = np.concatenate([p[0] for p in parts])
     order = np.argsort(rows, kind="stable")  # episode-major, steps in order
     return Samples(windows=np.concatenate([p[1] for p in parts])[order],

@@ -65,16 +65,14 @@ class Samples:
 
 
 def sample_episodes(dataset, split: str, count: int, rng: np.random.Generator) -> np.ndarray:
-    """(count, 3) int64 rows (scene index, start global id, target), drawn as the env does."""
+    """(count, 3) int64 rows (scene index, start global id, target), each drawn as the env
+    draws an episode (:func:`toolkit.env.sample_episode`)."""
+    from toolkit.env import sample_episode
+
     pool = dataset.start_pool(split)
     if not pool:
         raise CrgnavError(f"{dataset.path}: no {split} scene has a reachable target")
-    rows = np.empty((count, 3), np.int64)
-    for k in range(count):
-        scene, pairs = pool[int(rng.integers(len(pool)))]
-        target, starts = pairs[int(rng.integers(len(pairs)))]
-        rows[k] = scene, int(starts[int(rng.integers(len(starts)))]), target
-    return rows
+    return np.array([sample_episode(pool, rng) for _ in range(count)], np.int64).reshape(count, 3)
 
 
 def _rollout(dataset, episodes: np.ndarray, kind: str, rng: np.random.Generator):

@@ -23,10 +23,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-GAMMA = 0.99
-TAU = 1.0
-ENTROPY_BETA = 0.01
-VALUE_COEF = 0.5
+from rl.config import ENTROPY_BETA, GAMMA, TAU, VALUE_COEF
 
 
 class LossTerms(NamedTuple):

@@ -36,6 +36,8 @@ docs/design.md) trains ``policy_net`` alone: the extractor and the pretrained he
 weights and the update skips the extractor backward. Without ``--init`` the whole model
 starts from scratch (the paper's "without pre-training" row).
 
+The folder's lifecycle is every training stage's (:class:`toolkit.runs.RunFolder`: one
+writer, ``--resume`` / ``--force``, config.toml, log.jsonl + TensorBoard, best/last).
 Ctrl-C stops the workers, saves ``last.pt`` and exits with status 130; ``--resume``
 continues from ``last.pt`` (model, optimizer state, counters, best SR). A worker that dies is
 reported as ``worker R died: ...``; the other workers are stopped, nothing is written over
@@ -48,17 +50,17 @@ import argparse
 import contextlib
 import dataclasses
 import os
+import queue as queue_module
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from rl.config import FinetuneConfig
-from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args, save_run_config
+from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args
 from toolkit.errors import CrgnavError
-from toolkit.io import write_json
-from toolkit.logs import tensorboard_writer, write_scalars
 
 
 # ---------------------------------------------------------------------- CLI
@@ -114,23 +116,20 @@ def model_from_pretrain(path: str, dataset, arch: dict[str, Any], seed: int):
 
 # ---------------------------------------------------------------------- logging
 class Curves:
-    """Training curves: per-episode stats, moving averages over 100 episodes, jsonl + TB."""
+    """Training curves: per-episode stats and moving averages over 100 episodes, written to
+    the run folder's log (and TensorBoard) every ``log_every`` episodes."""
 
     WINDOW = 100
 
-    def __init__(self, out: Path, log_every: int, rank: int | None = None) -> None:
-        """``rank``: under torchrun (rl/distributed.py), the rank whose curves these are: rank 0
-        writes ``log.jsonl`` and TensorBoard, rank r > 0 ``log.rank{r}.jsonl``; rows name it."""
-        from toolkit.io import append_jsonl
-
-        self._append = append_jsonl
-        self.path = out / ("log.jsonl" if not rank else f"log.rank{rank}.jsonl")
+    def __init__(self, run, log_every: int, rank: int | None = None) -> None:
+        """``rank``: under torchrun (rl/distributed.py), the rank whose curves these are; rows
+        name it (rank r > 0 writes ``log.rank{r}.jsonl``, :class:`toolkit.runs.RunFolder`)."""
+        self.run = run
         self.rank = rank
         self.log_every = log_every
         self.recent: deque[dict] = deque(maxlen=self.WINDOW)
         self.pending_episodes: list[dict] = []
         self.pending_updates: list[dict] = []
-        self.tb = None if rank else tensorboard_writer(out)  # OUT/tb, or None without tensorboard
 
     def update(self, stats: dict) -> None:
         self.pending_updates.append(stats)
@@ -163,34 +162,29 @@ class Curves:
             if ups:
                 row[key] = _mean(ups, key)
         row.update(self.moving())
-        self._append(self.path, row)
-        write_scalars(self.tb, row, counters["steps"], "train")  # train/loss, ... (toolkit/logs.py)
+        self.run.log(row, counters["steps"], "train")  # train/loss, ... (toolkit/logs.py)
         self.pending_episodes, self.pending_updates = [], []
 
     def validation(self, row: dict) -> None:
-        self._append(self.path, row)
-        write_scalars(self.tb, row, row["steps"], "val")  # val/sr, val/spl, ...
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
+        self.run.log(row, row["steps"], "val")  # val/sr, val/spl, ...
 
 
 def _mean(rows: list[dict], key: str) -> float:
     return float(sum(float(r[key]) for r in rows) / len(rows))
 
 
-# ---------------------------------------------------------------------- the run
-class WorkerDied(Exception):
-    pass
-
-
+# ---------------------------------------------------------------------- the shared model
 class Trainer:
-    """Main-process side of a run: shared model and optimizer, workers, validation, checkpoints."""
+    """Main-process side of a run: the dataset, the shared model and optimizer, validation
+    and checkpoints (in the run folder ``run``)."""
 
-    def __init__(self, cfg: FinetuneConfig, ctx=None) -> None:
+    def __init__(self, cfg: FinetuneConfig, run, ctx=None) -> None:
         """``ctx``: this rank under torchrun (:func:`toolkit.distributed.init`); None: the one process."""
+        import torch
+
         from rl.shared_adam import FlatParameters, SharedAdam
+        from rl.update import device_precision, worker_model
+        from rl.worker import worker_devices
         from toolkit.models import ModelConfig, build_model
         from toolkit.models.checkpoint import (
             check_same_dataset,
@@ -201,40 +195,32 @@ class Trainer:
 
         self.cfg = cfg
         self.ctx = ctx
-        self.out = Path(cfg.out)
-        self.last_path, self.best_path = self.out / "last.pt", self.out / "best.pt"
-        if self.last_path.exists() and not cfg.resume:
-            raise CrgnavError(f"{self.out} already holds a run (last.pt): add --resume to continue it, "
-                              f"or choose another --out")
-        if cfg.resume and not self.last_path.exists():
-            raise CrgnavError(f"--resume: {self.last_path} not found")
+        self.run = run
         if not cfg.dataset:
             raise CrgnavError("--dataset is required")
-        from rl.worker import worker_devices
-
         self.devices = worker_devices(cfg.device, cfg.workers, ctx.local_rank if ctx is not None else None)
-        ds = open_dataset(cfg.dataset, splits=("train", "val"))
+        ds = open_dataset(cfg.dataset, splits=("train", "val"), features=cfg.features)
         if not ds.scene_indices("train"):
             raise CrgnavError(f"{cfg.dataset} has no train scenes")
         if len(ds.episodes.get("val", ())) == 0:
             raise CrgnavError(f"{cfg.dataset} has no val episodes to validate on")
         self.dataset = ds
         self.counters = {"episodes": 0, "steps": 0, "updates": 0}
-        self.best_sr: float | None = None
         self.init_val: dict | None = None
         optimizer_state = None
         if cfg.resume:
-            ckpt = load_checkpoint(self.last_path, kind="finetune")
-            check_same_dataset(ckpt, ds, self.last_path)
-            model = model_from_checkpoint(ckpt, ds, source=self.last_path)
+            ckpt = load_checkpoint(run.last, kind="finetune")
+            check_same_dataset(ckpt, ds, run.last)
+            model = model_from_checkpoint(ckpt, ds, source=run.last)
             self.counters = {k: int(ckpt.get(k, 0)) for k in self.counters}
-            self.best_sr = ckpt.get("best_val_sr")
+            if ckpt.get("best_val_sr") is not None:
+                run.best = {"sr": ckpt["best_val_sr"]}
             self.init_val = ckpt.get("init_val")
             optimizer_state = ckpt.get("optimizer_state")
         elif cfg.init:
-            model = model_from_pretrain(cfg.init, ds, cfg.architecture(), cfg.seed)
+            model = model_from_pretrain(cfg.init, ds, cfg.model_overrides(), cfg.seed)
         else:
-            model = build_model(ModelConfig.for_dataset(ds, **cfg.architecture()), seed=cfg.seed)
+            model = build_model(ModelConfig.for_dataset(ds, **cfg.model_overrides()), seed=cfg.seed)
         self.model_config = model.config
         self.shared = model  # its parameters: views of one shared-memory buffer
         self.optimizer = SharedAdam(FlatParameters(model, share=True), lr=cfg.lr)
@@ -244,34 +230,32 @@ class Trainer:
                 group["lr"] = cfg.lr
         self.optimizer.share_memory()
         ds.share_memory()
-        import torch
-
-        from rl.update import device_precision, worker_model
-
         self.eval_model = build_model(self.model_config)  # snapshots to save (the model's own config)
         device = torch.device(self.devices[0])  # validation runs where the first worker does
         self.val_model = worker_model(self.model_config, device_precision(cfg.act_precision, device), device)
 
+    @property
+    def best_sr(self) -> float | None:
+        return None if self.run.best is None else self.run.best["sr"]
+
     # -------------------------------------------------------------- validation
     def validate(self) -> dict:
         """Validate a snapshot of the shared weights; save last.pt (and best.pt if better)."""
-        from rl.agent import A3CAgent
+        from toolkit.agents import A3CAgent
         from toolkit.evaluate import evaluate_agent
 
         self.eval_model.load_state_dict(self.shared.state_dict())
         self.val_model.load_state_dict(self.eval_model.state_dict())
-        agent = A3CAgent(self.val_model, self.dataset)
+        agent = A3CAgent(self.val_model.eval(), self.dataset)
         res = evaluate_agent(self.dataset, "val", agent, runs=1, seed=self.cfg.seed,
                              episodes_limit=self.cfg.eval_episodes, acting=self.cfg.acting)
         overall = {k: res["overall"][k] for k in ("sr", "spl", "sr_l5", "spl_l5")}
-        sr = overall["sr"] or 0.0
-        improved = self.best_sr is None or sr > self.best_sr
-        if improved:
-            self.best_sr = sr
+        overall["sr"] = overall["sr"] or 0.0
+        improved = self.run.improves(overall)
         row = {"kind": "val", **self.counters, "time": round(time.time(), 1), **overall, "best": improved}
-        self.save(self.last_path, overall)
+        self.save(self.run.last, overall)
         if improved:
-            self.save(self.best_path, overall)
+            self.save(self.run.best_path, overall)
         return row
 
     def save(self, path: Path, val: dict | None) -> None:
@@ -284,7 +268,21 @@ class Trainer:
 
     def save_last(self) -> None:
         self.eval_model.load_state_dict(self.shared.state_dict())
-        self.save(self.last_path, None)
+        self.save(self.run.last, None)
+
+    def bc_val_sr(self) -> float | None:
+        """Val SR of the --init checkpoint's own (behaviour-cloning) agent, for comparison."""
+        from toolkit.agents import checkpoint_agent
+        from toolkit.evaluate import evaluate_agent
+
+        try:
+            agent = checkpoint_agent(self.cfg.init, self.dataset)
+        except CrgnavError as exc:
+            print(f"note: not scoring the --init agent ({exc})", file=sys.stderr)
+            return None
+        res = evaluate_agent(self.dataset, "val", agent, runs=1, seed=self.cfg.seed,
+                             episodes_limit=self.cfg.eval_episodes, acting=self.cfg.acting)
+        return res["overall"]["sr"]
 
     # -------------------------------------------------------------- budget
     def limits(self) -> tuple[int | None, int | None]:
@@ -308,6 +306,11 @@ class Trainer:
         episodes, steps = self.limits()
         return ((episodes is not None and self.counters["episodes"] >= episodes)
                 or (steps is not None and self.counters["steps"] >= steps))
+
+
+# ---------------------------------------------------------------------- the workers
+class WorkerDied(Exception):
+    pass
 
 
 class DeferredInterrupt:
@@ -379,221 +382,244 @@ def _start_ignoring_sigint(procs) -> None:
             signal.signal(signal.SIGINT, previous)
 
 
-def _bc_val_sr(trainer: Trainer) -> float | None:
-    """Val SR of the --init checkpoint's own (behaviour-cloning) agent, for comparison; None
-    when no loader for pretraining checkpoints is available."""
-    from toolkit.agents import checkpoint_agent
-    from toolkit.evaluate import evaluate_agent
+class WorkerPool:
+    """The worker processes of a run and what they share with the main process: the report
+    queue (``rl/worker.py`` says what a worker sends), the stop event and the run-wide
+    counters. ``handle(msg)`` is given every report but the exits.
 
-    try:
-        agent = checkpoint_agent(trainer.cfg.init, trainer.dataset, trainer.cfg.seed)
-        res = evaluate_agent(trainer.dataset, "val", agent, runs=1, seed=trainer.cfg.seed,
-                             episodes_limit=trainer.cfg.eval_episodes, acting=trainer.cfg.acting)
-    except CrgnavError as exc:
-        print(f"note: not scoring the --init agent ({exc})", file=sys.stderr)
-        return None
-    return res["overall"]["sr"]
+    The pool holds those objects for the workers' whole life: ``Process.start`` drops its
+    arguments, and a lock garbage-collected here is unlinked before a worker starting later
+    has opened it."""
 
+    def __init__(self, processes: list, queue, stop, progress, handle: Callable[[tuple], None]) -> None:
+        self.processes, self.queue, self.stop_event, self.handle = processes, queue, stop, handle
+        self.progress = progress
+        self.exited: set[int] = set()
+        self.interrupt = DeferredInterrupt()
 
-def finetune(cfg: FinetuneConfig) -> int:
-    """Run (or resume) fine-tuning; returns the exit status (0, 1: a worker died, 130: Ctrl-C)."""
-    import torch
+    def __enter__(self) -> WorkerPool:
+        self.interrupt.__enter__()  # Ctrl-C never lands inside a queue read
+        _start_ignoring_sigint(self.processes)
+        return self
 
-    # one thread in the main process: the workers own the cores (oversubscribed OpenMP
-    # threads spin: validation becomes many times slower on a busy 2-core machine)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) - cfg.workers))
-    try:
-        return _finetune(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    def __exit__(self, *exc) -> None:
+        self.interrupt.__exit__()
 
+    @property
+    def running(self) -> bool:
+        return len(self.exited) < len(self.processes)
 
-def _finetune(cfg: FinetuneConfig) -> int:
-    from toolkit import distributed
-    from toolkit.locking import claimed_folder
-
-    here = distributed.init("cpu")  # under torchrun: join the ranks (gloo), else the one process
-    try:  # one run per --out (rank 0 holds it); a failed first run leaves no folder
-        with claimed_folder(Path(cfg.out)) if here.is_main else contextlib.nullcontext():
-            return _finetune_rank(cfg, here)
-    finally:
-        distributed.shutdown(here)
-
-
-def _finetune_rank(cfg: FinetuneConfig, here) -> int:
-    from tqdm.auto import tqdm
-
-    from rl.distributed import LocalSGD
-    from toolkit.distributed import barrier
-
-    main = here.is_main
-    trainer = Trainer(cfg, here if here.distributed else None)
-    barrier(here)  # every rank has checked --out before rank 0 writes there
-    out = trainer.out
-    out.mkdir(parents=True, exist_ok=True)
-    if main:
-        save_run_config(out, cfg, "toolkit finetune")  # OUT/config.toml: --config it to repeat the run
-    curves = Curves(out, cfg.log_every, here.rank if here.distributed else None)
-    sync = LocalSGD(here, trainer.optimizer.flat, cfg.sync_every, getattr(trainer.optimizer, "_lock", None)) \
-        if here.distributed else None
-    # ALGO LOGIC: step 0, the initial model on the fixed val episodes (best.pt >= init)
-    if not cfg.resume and main:
-        row = trainer.validate()
-        trainer.init_val = {k: row[k] for k in ("sr", "spl", "sr_l5", "spl_l5")}
-        row["init"] = True
-        bc_sr = _bc_val_sr(trainer) if cfg.init else None
-        if bc_sr is not None:
-            trainer.init_val["bc_sr"] = row["bc_sr"] = bc_sr
-        curves.validation(row)
-        trainer.save(trainer.last_path, trainer.init_val)
-        trainer.save(trainer.best_path, trainer.init_val)
-        bc = "" if bc_sr is None else f" (the --init behaviour-cloning agent: {100 * bc_sr:.1f}%)"
-        print(f"step 0: val SR {100 * (row['sr'] or 0):.1f}%{bc}", file=sys.stderr)
-    if trainer.done():
-        print(f"nothing to do: the budget is already reached ({trainer.counters})", file=sys.stderr)
-        return 0
-
-    from rl.worker import Progress, failure_hook, worker_context, worker_main
-
-    ctx = worker_context()
-    queue, stop = ctx.Queue(), ctx.Event()
-    progress = Progress(ctx, trainer.counters["episodes"], trainer.counters["steps"])
-    base_seed = cfg.seed * 1_000_003 + trainer.counters["updates"]  # a resumed run sees new episodes
-    base_seed += 104_729 * here.rank  # each rank its own episodes
-    procs = [ctx.Process(target=worker_main, name=f"a3c-worker-{rank}", daemon=True,
-                         args=(rank, cfg, trainer.model_config, trainer.dataset, trainer.optimizer,
-                               queue, stop, progress, trainer.limits(), base_seed + 7919 * rank,
-                               failure_hook(rank), trainer.devices[rank]))
-             for rank in range(cfg.workers)]
-    _start_ignoring_sigint(procs)
-
-    unit, total = trainer.budget()
-    bar = tqdm(total=total, initial=min(trainer.counters[unit], total), unit=unit[:-1], desc="finetune",
-               dynamic_ncols=True, disable=None if main else True)
-    next_eval = (trainer.counters["episodes"] // cfg.eval_every + 1) * cfg.eval_every
-    exited: set[int] = set()
-    status = 0
-    last_validated: dict | None = None
-    row = {"sr": trainer.best_sr}
-
-    def handle(msg) -> None:
+    def poll(self, timeout: float) -> None:
+        """Handle the next report, if one comes within ``timeout`` s."""
+        try:
+            with self.interrupt.reading():
+                msg = self.queue.get(timeout=timeout)
+        except queue_module.Empty:
+            return
         kind, rank = msg[0], msg[1]
         if kind == "error":
             raise WorkerDied(f"worker {rank} died: {msg[2]}", rank, msg[3])
         if kind == "exit":
-            exited.add(rank)
+            self.exited.add(rank)
             return
-        _, _, stats, episodes = msg
-        trainer.counters["steps"] += stats["steps"]
-        trainer.counters["updates"] += 1
-        curves.update(stats)
-        if unit == "steps":
-            bar.update(min(stats["steps"], max(total - bar.n, 0)))
-        if episodes:
-            trainer.counters["episodes"] += len(episodes)
-            curves.episodes(episodes, dict(trainer.counters))
-            if unit == "episodes":
-                bar.update(min(len(episodes), max(total - bar.n, 0)))
-            m = curves.moving()
-            bar.set_postfix(sr=f"{100 * m['sr_avg']:.0f}%", len=f"{m['length_avg']:.1f}",
-                            best=f"{100 * (trainer.best_sr or 0):.0f}%", refresh=False)
+        self.handle(msg)
 
-    def poll(timeout: float) -> None:
-        import queue as queue_module
-
-        try:
-            with interrupt.reading():
-                msg = queue.get(timeout=timeout)
-        except queue_module.Empty:
-            return
-        handle(msg)
-
-    def check_alive() -> None:
-        for rank, p in enumerate(procs):
-            if p.exitcode not in (None, 0) and rank not in exited:
+    def check_alive(self) -> None:
+        """A worker that died without a word (killed) is a WorkerDied too."""
+        for rank, p in enumerate(self.processes):
+            if p.exitcode not in (None, 0) and rank not in self.exited:
                 deadline = time.monotonic() + 1.0  # its error report may still be in the queue
                 while time.monotonic() < deadline:
-                    poll(0.1)
+                    self.poll(0.1)
                 code = p.exitcode
                 how = f"killed by signal {-code}" if code < 0 else f"exit status {code}"
                 raise WorkerDied(f"worker {rank} died: {how} (no report)", rank, None)
 
-    def stop_workers(drain: bool) -> None:
-        stop.set()
+    def stop(self, drain: bool) -> None:
+        """Stop every worker (``drain``: their last reports still count), within 30 s."""
+        self.stop_event.set()
         deadline = time.monotonic() + 30.0
-        while any(p.is_alive() for p in procs) and time.monotonic() < deadline:
+        while any(p.is_alive() for p in self.processes) and time.monotonic() < deadline:
             try:
                 if drain:
-                    poll(0.1)
+                    self.poll(0.1)
                 else:
-                    with interrupt.reading():
-                        queue.get(timeout=0.1)
-            except WorkerDied:
-                pass
+                    with self.interrupt.reading():
+                        self.queue.get(timeout=0.1)
             except Exception:  # noqa: BLE001 - draining only
                 pass
-        for p in procs:
+        for p in self.processes:
             if p.is_alive():
                 p.terminate()
             p.join(timeout=5)
 
-    interrupt = DeferredInterrupt().__enter__()  # the previous SIGINT handler comes back in the finally
-    try:
-        while not trainer.done() and len(exited) < len(procs):
-            poll(0.25)
-            check_alive()
-            if sync is not None and sync.due(trainer.counters["updates"]):  # local SGD across ranks
-                sync.average(False, (trainer.counters["episodes"], trainer.counters["steps"]))
-            if main and trainer.counters["episodes"] >= next_eval:
-                next_eval += cfg.eval_every
-                curves.flush(dict(trainer.counters))
-                row = trainer.validate()
-                last_validated = dict(trainer.counters)
-                curves.validation(row)
-                bar.write(f"episode {row['episodes']}: val SR {100 * (row['sr'] or 0):.1f}%"
-                          + (" (best)" if row["best"] else ""))
-        stop_workers(drain=True)  # their last updates count
-        curves.flush(dict(trainer.counters))
+
+# ---------------------------------------------------------------------- the run
+def finetune(cfg: FinetuneConfig, worker: Callable | None = None) -> int:
+    """Run (or resume) fine-tuning; returns the exit status (0, 1: a worker died, 130: Ctrl-C).
+
+    ``worker``: the worker process's entry (default :func:`rl.worker.worker_main`; a test
+    passes one that fails on purpose).
+    """
+    import torch
+
+    from rl.worker import worker_main
+    from toolkit import distributed
+    from toolkit.runs import RunFolder
+
+    cfg.validate()
+    # one thread in the main process: the workers own the cores (oversubscribed OpenMP
+    # threads spin: validation becomes many times slower on a busy 2-core machine)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) - cfg.workers))
+    here = distributed.init("cpu")  # under torchrun: join the ranks (gloo), else the one process
+    run = RunFolder(cfg.out, "finetune", "sr", resume=cfg.resume, force=cfg.force, main=here.is_main,
+                    rank=here.rank if here.distributed else None)
+    try:  # one run per --out (rank 0 holds it); a failed first run leaves no folder
+        with run.claim():
+            return FinetuneRun(cfg, here, run, worker or worker_main).train()
+    finally:
+        distributed.shutdown(here)
+        torch.set_num_threads(threads)
+
+
+class FinetuneRun:
+    """One rank's training loop: validate the start, run the workers, validate as the
+    episodes come in, stop at the budget, on Ctrl-C or when a worker dies."""
+
+    def __init__(self, cfg: FinetuneConfig, here, run, worker: Callable) -> None:
+        from toolkit.distributed import barrier
+
+        self.cfg, self.here, self.run, self.worker = cfg, here, run, worker
+        self.trainer = Trainer(cfg, run, here if here.distributed else None)
+        barrier(here)  # every rank has checked --out before rank 0 writes there
+        run.write_config(cfg)  # OUT/config.toml: --config it to repeat the run
+        self.curves = Curves(run, cfg.log_every, here.rank if here.distributed else None)
+        self.bar = None
+        self.unit, self.total = self.trainer.budget()
+
+    def validate_start(self) -> None:
+        """Step 0: the initial model on the fixed val episodes (so best.pt >= the start)."""
+        trainer = self.trainer
+        row = trainer.validate()
+        trainer.init_val = {k: row[k] for k in ("sr", "spl", "sr_l5", "spl_l5")}
+        row["init"] = True
+        bc_sr = trainer.bc_val_sr() if self.cfg.init else None
+        if bc_sr is not None:
+            trainer.init_val["bc_sr"] = row["bc_sr"] = bc_sr
+        self.curves.validation(row)
+        trainer.save(self.run.last, trainer.init_val)
+        trainer.save(self.run.best_path, trainer.init_val)
+        bc = "" if bc_sr is None else f" (the --init behaviour-cloning agent: {100 * bc_sr:.1f}%)"
+        print(f"step 0: val SR {100 * (row['sr'] or 0):.1f}%{bc}", file=sys.stderr)
+
+    def start_workers(self) -> WorkerPool:
+        from rl.worker import Progress, worker_context
+        from toolkit.models.registry import registered_kinds
+
+        trainer, cfg = self.trainer, self.cfg
+        ctx = worker_context()
+        queue, stop = ctx.Queue(), ctx.Event()
+        progress = Progress(ctx, trainer.counters["episodes"], trainer.counters["steps"])
+        base_seed = cfg.seed * 1_000_003 + trainer.counters["updates"]  # a resumed run sees new episodes
+        base_seed += 104_729 * self.here.rank  # each rank its own episodes
+        procs = [ctx.Process(target=self.worker, name=f"a3c-worker-{rank}", daemon=True,
+                             args=(rank, cfg, trainer.model_config, trainer.dataset, trainer.optimizer,
+                                   queue, stop, progress, trainer.limits(), base_seed + 7919 * rank,
+                                   trainer.devices[rank], registered_kinds()))
+                 for rank in range(cfg.workers)]
+        return WorkerPool(procs, queue, stop, progress, self.report)
+
+    def report(self, msg: tuple) -> None:
+        """A worker's update: count it, log it, move the bar."""
+        _, _, stats, episodes = msg
+        trainer, bar = self.trainer, self.bar
+        trainer.counters["steps"] += stats["steps"]
+        trainer.counters["updates"] += 1
+        self.curves.update(stats)
+        if self.unit == "steps":
+            bar.update(min(stats["steps"], max(self.total - bar.n, 0)))
+        if episodes:
+            trainer.counters["episodes"] += len(episodes)
+            self.curves.episodes(episodes, dict(trainer.counters))
+            if self.unit == "episodes":
+                bar.update(min(len(episodes), max(self.total - bar.n, 0)))
+            m = self.curves.moving()
+            bar.set_postfix(sr=f"{100 * m['sr_avg']:.0f}%", len=f"{m['length_avg']:.1f}",
+                            best=f"{100 * (trainer.best_sr or 0):.0f}%", refresh=False)
+
+    def train(self) -> int:
+        from tqdm.auto import tqdm
+
+        from rl.distributed import LocalSGD
+
+        cfg, here, trainer, run = self.cfg, self.here, self.trainer, self.run
+        main = here.is_main
+        if not cfg.resume and main:
+            self.validate_start()
+        if trainer.done():
+            print(f"nothing to do: the budget is already reached ({trainer.counters})", file=sys.stderr)
+            return 0
+        sync = LocalSGD(here, trainer.optimizer.flat, cfg.sync_every, getattr(trainer.optimizer, "_lock", None)) \
+            if here.distributed else None
+        self.bar = tqdm(total=self.total, initial=min(trainer.counters[self.unit], self.total), unit=self.unit[:-1],
+                        desc="finetune", dynamic_ncols=True, disable=None if main and cfg.progress else True)
+        next_eval = (trainer.counters["episodes"] // cfg.eval_every + 1) * cfg.eval_every
+        last_validated: dict | None = None
+        row = {"sr": trainer.best_sr}
+        with self.start_workers() as pool:
+            try:
+                while not trainer.done() and pool.running:
+                    pool.poll(0.25)
+                    pool.check_alive()
+                    if sync is not None and sync.due(trainer.counters["updates"]):  # local SGD across ranks
+                        sync.average(False, (trainer.counters["episodes"], trainer.counters["steps"]))
+                    if main and trainer.counters["episodes"] >= next_eval:
+                        next_eval += cfg.eval_every
+                        self.curves.flush(dict(trainer.counters))
+                        row = trainer.validate()
+                        last_validated = dict(trainer.counters)
+                        self.curves.validation(row)
+                        self.bar.write(f"episode {row['episodes']}: val SR {100 * (row['sr'] or 0):.1f}%"
+                                       + (" (best)" if row["best"] else ""))
+                pool.stop(drain=True)  # their last updates count
+            except WorkerDied as exc:
+                self.bar.close()
+                message, rank, tb = exc.args
+                pool.stop(drain=False)
+                if tb:
+                    (run.out / f"worker-{rank}.traceback.txt").write_text(tb)
+                print(f"toolkit finetune: error: {message}; stopped the other workers; {run.last} "
+                      f"is the last good checkpoint", file=sys.stderr)
+                return 1
+            except KeyboardInterrupt:
+                pool.interrupt.ignore()  # a second Ctrl-C must not cut the shutdown short
+                self.bar.close()
+                pool.stop(drain=True)
+                self.curves.flush(dict(trainer.counters))
+                if main:
+                    trainer.save_last()
+                print(f"toolkit finetune: interrupted; saved {run.last} "
+                      f"({trainer.counters['episodes']} episodes, {trainer.counters['steps']} steps)", file=sys.stderr)
+                return 130
+        self.curves.flush(dict(trainer.counters))
         totals = {k: trainer.counters[k] for k in ("episodes", "steps")}
         if sync is not None:  # every rank ends with the mean model; the counts of all ranks
             totals = dict(zip(totals, (int(v) for v in sync.finish(tuple(totals.values()))), strict=True))
-        bar.close()
+        self.bar.close()
         if not main:
             return 0
         if trainer.counters != last_validated:
             row = trainer.validate()
-            curves.validation(row)
+            self.curves.validation(row)
         everyone = "" if sync is None else f" ({totals['episodes']} episodes on {here.world_size} ranks)"
         print(f"done: {trainer.counters['episodes']} episodes, {trainer.counters['steps']} steps{everyone}; "
               f"final val SR {100 * (row['sr'] or 0):.1f}%, best {100 * (trainer.best_sr or 0):.1f}% "
-              f"-> {trainer.best_path}")
-        write_json(out / "results.json", {
+              f"-> {run.best_path}")
+        run.write_results({
             **dict(trainer.counters), "final_val": {k: row.get(k) for k in ("sr", "spl", "sr_l5", "spl_l5")},
             "best_val_sr": trainer.best_sr, "init_val": trainer.init_val,
-            "best": str(trainer.best_path), "last": str(trainer.last_path),
+            "best": str(run.best_path), "last": str(run.last),
             "world_size": here.world_size, "devices": sorted(set(trainer.devices)), "all_ranks": totals,
             "sync_rounds": 0 if sync is None else sync.rounds})
-    except WorkerDied as exc:
-        bar.close()
-        message, rank, tb = exc.args
-        stop_workers(drain=False)
-        if tb:
-            (out / f"worker-{rank}.traceback.txt").write_text(tb)
-        print(f"toolkit finetune: error: {message}; stopped the other workers; {trainer.last_path} "
-              f"is the last good checkpoint", file=sys.stderr)
-        status = 1
-    except KeyboardInterrupt:
-        interrupt.ignore()  # a second Ctrl-C must not cut the shutdown short
-        bar.close()
-        stop_workers(drain=True)
-        curves.flush(dict(trainer.counters))
-        if main:
-            trainer.save_last()
-        print(f"toolkit finetune: interrupted; saved {trainer.last_path} "
-              f"({trainer.counters['episodes']} episodes, {trainer.counters['steps']} steps)", file=sys.stderr)
-        status = 130
-    finally:
-        curves.close()
-        interrupt.__exit__()
-    return status
+        return 0

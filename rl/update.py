@@ -26,7 +26,7 @@ The speed paths sit behind one switch, :attr:`LocalModels.fast` (the workers' se
   memory keeps growing); the LSTM adds its weights' gradients straight into the flat
   buffer (``StackedLSTM.grad_in_place``);
 - reference (``fast=False``): everything in fp32, the whole recompute (extractor and
-  policy) as one autograd graph, one ``backward``. tests/test_rl.py checks the two give the
+  policy) as one autograd graph, one ``backward``. tests/test_rl_update.py checks the two give the
   same gradient.
 """
 

@@ -15,17 +15,12 @@ a queue: ``("rollout", rank, update_stats, [episode_stats, ...])``; on an except
 ``("error", rank, message, traceback)`` and exits with status 1; on a clean stop
 ``("exit", rank, None)``. The run's budget is checked at every episode end and every step,
 so a worker stops mid-update once it is reached (its rollouts are cut there).
-
-Testing hook: ``CRGNAV_RL_FAIL="RANK:N"`` makes worker RANK raise after N updates;
-``"RANK:N:exit"`` makes it die without a word (``os._exit(3)``), like a killed process. It is
-read by the main process (workers fork from a server started earlier) and passed along.
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
-import os
 import signal
 import traceback
 
@@ -37,17 +32,7 @@ from rl.shared_adam import SharedAdam
 from rl.update import LocalModels, update
 from toolkit.env import OfflineNavEnv
 from toolkit.models import ModelConfig
-
-FAIL_ENV = "CRGNAV_RL_FAIL"
-
-
-def failure_hook(rank: int) -> tuple[int, bool] | None:
-    """The ``CRGNAV_RL_FAIL`` testing hook for worker ``rank`` (read in the main process)."""
-    spec = os.environ.get(FAIL_ENV, "")
-    parts = spec.split(":")
-    if len(parts) < 2 or not parts[0].isdigit() or int(parts[0]) != rank:
-        return None
-    return int(parts[1]), len(parts) > 2 and parts[2] == "exit"
+from toolkit.models.registry import register_model_kind
 
 
 class Progress:
@@ -119,17 +104,19 @@ def worker_context():
 
 def worker_main(rank: int, cfg: FinetuneConfig, model_config: ModelConfig, dataset, optimizer: SharedAdam,
                 queue, stop, progress: Progress, budget: tuple[int | None, int | None], seed: int,
-                fail: tuple[int, bool] | None = None, device: str = "cpu") -> None:
+                device: str = "cpu", model_kinds: dict | None = None) -> None:
     """Entry point of a worker process (see :func:`worker_context`).
 
     ``optimizer`` carries the shared flat parameters (``optimizer.flat``); ``budget``: the
-    (episodes, steps) totals of the run (None = no limit on that one); ``fail``: the testing
-    hook (:func:`failure_hook`); ``device``: where the local model computes
-    (:func:`worker_devices`).
+    (episodes, steps) totals of the run (None = no limit on that one); ``device``: where the
+    local model computes (:func:`worker_devices`); ``model_kinds``: the kinds registered in
+    the main process (:func:`toolkit.models.registry.registered_kinds`).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     torch.set_num_threads(1)
     try:
+        for name, extractor in (model_kinds or {}).items():
+            register_model_kind(name, extractor)
         local = LocalModels(model_config, cfg.precision, cfg.act_precision, freeze=cfg.freeze_extractor,
                             device=torch.device(device))
         if local.flat.data.numel() != optimizer.flat.numel():
@@ -152,10 +139,6 @@ def worker_main(rank: int, cfg: FinetuneConfig, model_config: ModelConfig, datas
             _release_free_memory()
             updates += 1
             queue.put(("rollout", rank, stats, episodes))
-            if fail is not None and updates >= fail[0]:
-                if fail[1]:
-                    os._exit(3)
-                raise RuntimeError(f"injected failure after {updates} updates ({FAIL_ENV})")
         queue.put(("exit", rank, None))
     except BaseException as exc:  # report, then die with a non-zero status
         last = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]

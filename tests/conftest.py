@@ -1,5 +1,10 @@
 """Shared fixtures: ``synthetic_dataset``, a tiny hand-made dataset (:mod:`toolkit.testing`),
-and ``smoke_dataset``, the real smoke preset built by the real builder."""
+and ``smoke_dataset``, the real smoke preset built by the real builder; shared helpers
+(small models, checkpoints, recipes) are in :mod:`toolkit.testing`.
+
+The slow tier is marked where the time goes: a test that uses a fixture of
+:data:`SLOW_FIXTURES` (a real build, a training run) is slow without a marker of its own;
+``@pytest.mark.slow`` on a test is for a test that is slow by itself."""
 
 from __future__ import annotations
 
@@ -35,9 +40,19 @@ def smoke_dataset(tmp_path_factory) -> Path:
     return out
 
 
+# fixtures that build with PyBullet or train: every test that uses one is in the slow tier
+SLOW_FIXTURES = frozenset({"smoke_dataset", "tiny", "recipe_and_single", "room", "run_dir"})
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 # Datasets every split-level correctness test (e.g. the expert scoring 1/1) must pass on; the
 # smoke build (a minute on 2 cores) belongs to the slow tier.
-EVAL_DATASET_FIXTURES = ["synthetic_dataset", pytest.param("smoke_dataset", marks=pytest.mark.slow)]
+EVAL_DATASET_FIXTURES = ["synthetic_dataset", pytest.param("smoke_dataset", marks=pytest.mark.slow)]  # via getfixturevalue
 
 
 @pytest.fixture(params=EVAL_DATASET_FIXTURES)

@@ -455,7 +455,6 @@ def test_evaluate_runs_on_an_import_with_a_checkpoint_of_the_same_contract(synth
     assert err.count("\n") == 1 and "does not fit the observations" in err
 
 
-@pytest.mark.slow
 def test_round_trip_smoke_and_evaluate(smoke_dataset, tmp_path, capsys):
     from toolkit.models import ModelConfig, build_model
     from toolkit.models.checkpoint import save_checkpoint

@@ -80,7 +80,6 @@ def recipe_and_single(tmp_path_factory) -> tuple[Path, Path]:
     return recipe, single
 
 
-@pytest.mark.slow
 def test_host_loop_shards_merge_to_the_one_machine_build(recipe_and_single, tmp_path):
     recipe, single = recipe_and_single
     launcher = tmp_path / "local.sh"  # "ssh HOST CMD", here: run CMD on this machine

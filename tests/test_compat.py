@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import json
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -26,10 +27,7 @@ from toolkit.models.checkpoint import (
 )
 from toolkit.models.inputs import gather
 from toolkit.offline.dataset import open_dataset
-from toolkit.testing import SCENES, write_synthetic_dataset
-
-SMALL = dict(d_model=32, heads=2, layers=1, hidden=32, ffn_dim=32, bc_hidden=32, baseline_dim=32,
-             precision="fp32", seq_len=2)
+from toolkit.testing import SCENES, SMALL_MODEL, write_synthetic_dataset
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -44,7 +42,7 @@ def _one_thread():
 def ckpt_path(synthetic, tmp_path_factory):
     """A pretraining checkpoint of a small model, saved against the synthetic dataset."""
     path = tmp_path_factory.mktemp("compat") / "pre.pt"
-    save_checkpoint(path, "pretrain", build_model(ModelConfig.for_dataset(synthetic, **SMALL), seed=0), synthetic)
+    save_checkpoint(path, "pretrain", build_model(ModelConfig.for_dataset(synthetic, **SMALL_MODEL), seed=0), synthetic)
     return path
 
 
@@ -86,7 +84,7 @@ def test_init_and_visualize_accept_fresh_rooms(fresh, ckpt_path):
     from toolkit.visualize import load_model
 
     model = model_from_pretrain(str(ckpt_path), fresh, {}, seed=0)
-    assert model.config.seq_len == SMALL["seq_len"]
+    assert model.config.seq_len == SMALL_MODEL["seq_len"]
     _, model = load_model(str(ckpt_path), fresh)
     assert not model.training
 
@@ -164,12 +162,14 @@ def test_older_checkpoints_are_checked_on_their_model_config(synthetic, fresh, c
 def test_resuming_still_demands_the_same_dataset(synthetic, fresh_path, tmp_path):
     from rl.config import FinetuneConfig
     from rl.train import Trainer
+    from toolkit.runs import RunFolder
 
     out = tmp_path / "run"
     out.mkdir()
-    save_checkpoint(out / "last.pt", "finetune", build_model(ModelConfig.for_dataset(synthetic, **SMALL)), synthetic)
+    save_checkpoint(out / "last.pt", "finetune", build_model(ModelConfig.for_dataset(synthetic, **SMALL_MODEL)), synthetic)
+    cfg = FinetuneConfig(dataset=str(fresh_path), out=str(out), resume=True, workers=1)
     with pytest.raises(CrgnavError, match="cannot resume .*built with config synthetic-0"):
-        Trainer(FinetuneConfig(dataset=str(fresh_path), out=str(out), resume=True, workers=1))
+        Trainer(cfg, RunFolder(out, "finetune", "sr", resume=True))
 
 
 def test_pretraining_and_fine_tuning_resume_through_one_check(synthetic, fresh):
@@ -222,7 +222,7 @@ def test_checkpoint_round_trip_gives_identical_logits(synthetic, tmp_path, kind)
     """save_checkpoint -> load_agent: the agent's model returns the saved model's logits exactly."""
     from toolkit.models.inputs import gather
 
-    model = build_model(ModelConfig.for_dataset(synthetic, **SMALL), seed=3).eval()
+    model = build_model(ModelConfig.for_dataset(synthetic, **SMALL_MODEL), seed=3).eval()
     with torch.no_grad():  # move the weights off their initialization
         for p in model.parameters():
             p.add_(0.01 * torch.randn_like(p))
@@ -238,3 +238,19 @@ def test_checkpoint_round_trip_gives_identical_logits(synthetic, tmp_path, kind)
         assert torch.equal(want, got)
         assert torch.equal(model.action_head(model.represent(obs), obs.target),
                            loaded.action_head(loaded.represent(obs), obs.target))
+
+
+def test_checkpoints_written_by_crgnav_0_1_still_play(synthetic):
+    """Checkpoints written before the model registry and the run folder (tests/data, made by
+    commit 71192b0 on the default synthetic dataset) load and score as they did then (within
+    one episode: fp32 rounding may differ between CPUs)."""
+    from toolkit.agents import load_agent
+    from toolkit.evaluate import evaluate_agent
+
+    folder = Path(__file__).parent / "data" / "v0.1-checkpoints"
+    recorded = json.loads((folder / "scores.json").read_text())
+    for name, want in recorded["scores"].items():
+        agent = load_agent(str(folder / name), synthetic)
+        got = evaluate_agent(synthetic, recorded["split"], agent, runs=recorded["runs"], seed=recorded["seed"])
+        episodes = got["overall"]["episodes"]
+        assert abs(got["overall"]["sr"] - want["sr"]) <= 1 / episodes + 1e-9, (name, got["overall"], want)

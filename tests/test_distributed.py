@@ -11,6 +11,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -19,7 +20,9 @@ import torch
 import torch.multiprocessing as mp
 
 from pretrain.train import PretrainConfig, pretrain
+from toolkit.cli import main
 from toolkit.io import load_torch
+from toolkit.testing import small_pretrain_config
 
 REPO = Path(__file__).resolve().parents[1]
 # Float summation order is the only difference (a batch's loss summed over 2 shards, the
@@ -30,10 +33,8 @@ ATOL, RTOL = 2e-4, 1e-3
 
 def tiny(dataset, out, **kw) -> PretrainConfig:
     """Expert round + one DAgger round (its samples are broadcast from rank 0), fp32."""
-    base = dict(dataset=str(dataset), out=str(out), seq_len=2, layers=1, heads=2, episodes=12, val_episodes=6,
-                epochs=1, batch_size=16, threads=1, dagger=1, dagger_episodes=8, precision="fp32", device="cpu")
-    base.update(kw)
-    return PretrainConfig(**base)
+    return small_pretrain_config(dataset, out, **{"threads": 1, "dagger": 1, "dagger_episodes": 8,
+                                                  "device": "cpu", **kw})
 
 
 def _free_port() -> int:
@@ -46,16 +47,17 @@ def _rank(rank: int, world: int, port: int, cfg: dict, stop_after: int | None, c
     """One rank, with the variables torchrun sets; counts the samples its losses saw."""
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    import pretrain.losses as losses
     import pretrain.train as train
 
     seen = []
-    original = train.sample_loss
+    original = losses.sample_loss
 
-    def counting(model, dataset, samples, mb, cfg, module=None):
+    def counting(model, dataset, samples, mb, *args, **kwargs):
         seen.append(len(mb))
-        return original(model, dataset, samples, mb, cfg, module)
+        return original(model, dataset, samples, mb, *args, **kwargs)
 
-    train.sample_loss = counting
+    losses.sample_loss = counting
     train.pretrain(PretrainConfig(**cfg), progress=False, stop_after=stop_after)
     Path(counts, f"rank{rank}.json").write_text(json.dumps(sum(seen)))
 
@@ -116,3 +118,38 @@ def test_torchrun_cli(synthetic_dataset, tmp_path):
     assert "[rank 1/2]" not in done.stdout  # rank 0 alone reports
     assert json.loads((out / "results.json").read_text())["world_size"] == 2
     assert (out / "last.pt").exists() and (out / "best.pt").exists()
+
+
+@pytest.mark.parametrize(("env", "needle"), [
+    ({"RANK": "abc", "WORLD_SIZE": "2"}, "RANK='abc' is not an integer"),
+    ({"RANK": "5", "WORLD_SIZE": "2"}, "need 0 <= RANK < WORLD_SIZE"),
+    ({"RANK": "0", "WORLD_SIZE": "0"}, "need 0 <= RANK < WORLD_SIZE"),
+    ({"RANK": "0", "WORLD_SIZE": "2", "MASTER_PORT": "29500"}, "MASTER_ADDR is not set"),
+    ({"RANK": "0", "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "x"}, "MASTER_PORT='x'"),
+])
+def test_bad_torchrun_variables_are_one_line(synthetic_dataset, tmp_path, monkeypatch, capsys, env, needle):
+    """Checked before anything waits: RANK=5 of WORLD_SIZE=2 hung for minutes, RANK=abc was
+    an internal error."""
+    for name in ("MASTER_ADDR", "MASTER_PORT", "LOCAL_RANK"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    for command in ("pretrain", "finetune"):
+        assert main([command, "--dataset", str(synthetic_dataset), "--out", str(tmp_path / command)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+        assert not (tmp_path / command).exists()
+
+
+def test_a_rank_that_never_comes_is_named_after_the_rendezvous_timeout(synthetic_dataset, tmp_path, monkeypatch,
+                                                                        capsys):
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", str(_free_port()))
+    monkeypatch.setenv("CRGNAV_RENDEZVOUS_TIMEOUT", "2")
+    started = time.monotonic()
+    assert main(["pretrain", "--dataset", str(synthetic_dataset), "--out", str(tmp_path / "run")]) == 2
+    assert time.monotonic() - started < 60
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ranks 1 did not join within 2 s" in err[0], err

@@ -7,8 +7,16 @@ import json
 import numpy as np
 import pytest
 
-from toolkit.acting import choose_actions, done_allowed, seeded_generator
-from toolkit.agents import ExpertAgent, RandomAgent, load_agent, register_checkpoint_loader
+from toolkit.acting import choose_actions, seeded_generator
+from toolkit.agents import (
+    A3CAgent,
+    BCAgent,
+    ExpertAgent,
+    NeuralAgent,
+    RandomAgent,
+    load_agent,
+    register_agent_kind,
+)
 from toolkit.cli import main
 from toolkit.constants import DONE, NUM_ACTIONS, ROTATE_LEFT, max_episode_steps
 from toolkit.errors import CrgnavError
@@ -16,6 +24,7 @@ from toolkit.evaluate import evaluate_agent, play_episodes, split_episodes
 from toolkit.metrics import LOOP_DISTINCT_STATES
 from toolkit.offline.dataset import open_dataset
 from toolkit.offline.expert import optimal_actions
+from toolkit.testing import small_model
 
 
 @pytest.mark.parametrize("split", ["val", "test"])
@@ -141,9 +150,9 @@ def test_checkpoint_agents(synthetic, tmp_path):
         load_agent(str(bad), synthetic)
     ckpt = tmp_path / "c.pt"
     torch.save({"kind": "unit-test", "dataset_fingerprint": synthetic.fingerprint}, ckpt)
-    with pytest.raises(CrgnavError, match="no agent loader"):
+    with pytest.raises(CrgnavError, match="no agent plays checkpoints of kind 'unit-test'"):
         load_agent(str(ckpt), synthetic)
-    register_checkpoint_loader("unit-test", lambda c, ds, seed, path: ExpertAgent(ds))
+    register_agent_kind("unit-test", lambda c, ds, path: ExpertAgent(ds))
     assert isinstance(load_agent(str(ckpt), synthetic), ExpertAgent)
     torch.save({"kind": "unit-test", "dataset_fingerprint": "other"}, ckpt)  # other rooms: fine
     assert isinstance(load_agent(str(ckpt), synthetic), ExpertAgent)
@@ -154,23 +163,12 @@ def test_checkpoint_agents(synthetic, tmp_path):
 
 # ---------------------------------------------------------------------- acting modes
 
-TINY = dict(seq_len=2, hidden=32, d_model=32, ffn_dim=32, bc_hidden=32, precision="fp32")
-
-
 def _model(ds, seed=0):
-    from toolkit.models import ModelConfig, build_model
-
-    return build_model(ModelConfig.for_dataset(ds, **TINY), seed=seed)
+    return small_model(ds, seed=seed, heads=4, layers=2, baseline_dim=512).eval()
 
 
 def _neural(kind, ds, **kw):
-    if kind == "bc":
-        from pretrain.agent import BCAgent
-
-        return BCAgent(_model(ds), ds, **kw)
-    from rl.agent import A3CAgent
-
-    return A3CAgent(_model(ds), ds, **kw)
+    return (BCAgent if kind == "bc" else A3CAgent)(_model(ds), ds, **kw)
 
 
 class _Trace:
@@ -245,9 +243,9 @@ def test_greedy_is_argmax_and_runs_once(synthetic, kind):
     got = agent.act(rows, starts, targets, np.full(len(rows), -1), [[int(s)] for s in starts])
     with torch.inference_mode():
         if kind == "bc":
-            from pretrain.train import batch_logits
+            from toolkit.models.nav import window_heads
 
-            logits = batch_logits(agent.model, synthetic, np.repeat(starts[:, None], 2, 1), targets)
+            logits = window_heads(agent.model, synthetic, np.repeat(starts[:, None], 2, 1), targets)[0]
         else:
             from toolkit.models.inputs import gather, window_ids
 
@@ -264,25 +262,19 @@ def test_greedy_is_argmax_and_runs_once(synthetic, kind):
     assert res["acting"] == "greedy" and agent.acting == "greedy"
 
 
-class _DoneFirst:
+class _DoneFirst(NeuralAgent):
     """A policy whose Done logit dominates: plays Done at once unless the mask forbids it."""
 
-    name = "done-first"
-
     def __init__(self, ds):
-        self.dataset, self.acting, self.done_mask = ds, "greedy", False
+        super().__init__(_model(ds), ds, "done-first", acting="greedy")
 
-    def reset(self, targets, seed):
-        self.generator = seeded_generator(seed)
-
-    def act(self, rows, states, targets, prev, history):
+    def logits(self, rows, windows, targets, prev_actions):
         import torch
 
         logits = torch.zeros(len(rows), NUM_ACTIONS)
         logits[:, DONE] = 5.0
         logits[:, ROTATE_LEFT] = 1.0
-        allowed = done_allowed(self.dataset, states, targets) if self.done_mask else None
-        return choose_actions(logits, self.acting, self.generator, allowed)
+        return logits
 
 
 def test_done_mask_never_plays_done_out_of_view(synthetic):
@@ -400,8 +392,6 @@ def test_cli_acting_modes_json(synthetic_dataset, bc_checkpoint, tmp_path, capsy
 
 
 def test_cli_unknown_acting_is_one_line(synthetic_dataset, capsys):
-    with pytest.raises(SystemExit) as exit_:
-        main(["evaluate", "--dataset", str(synthetic_dataset), "--agent", "expert", "--acting", "softmax"])
-    assert exit_.value.code == 2
+    assert main(["evaluate", "--dataset", str(synthetic_dataset), "--agent", "expert", "--acting", "softmax"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--acting" in err[0] and "greedy" in err[0]

@@ -46,7 +46,6 @@ def test_tables_average_over_the_seeds_that_finished(tmp_path):
     assert "| full CRG-TSR | ✓ | ✓ | ✓ | ✓ | 2 |" in text
 
 
-@pytest.mark.slow
 def test_a_tiny_campaign_runs_a_table_and_skips_it_when_rerun(smoke_dataset, tmp_path, capsys):
     argv = ["--dataset", str(smoke_dataset), "--out", str(tmp_path), "--seeds", "0",
             "--tables", "graph", "--budget", "tiny"]

@@ -10,25 +10,24 @@ import numpy as np
 import pytest
 import torch
 
+from pretrain.config import PretrainConfig
 from pretrain.dagger import beta_for_round, dagger_samples
-from pretrain.train import PretrainConfig, action_loss, pretrain, sample_loss
+from pretrain.losses import action_loss, sample_loss
+from pretrain.train import pretrain
 from pretrain.trajectories import make_samples
 from toolkit.constants import DONE, NUM_ACTIONS, NUM_MOVEMENT_ACTIONS, TRAIN_MAX_STEPS
 from toolkit.io import load_torch
 from toolkit.models import ModelConfig, build_model
 from toolkit.offline.expert import optimal_action_sets, optimal_actions
+from toolkit.testing import small_pretrain_config
 
 
 def tiny(dataset, out, **kw) -> PretrainConfig:
-    base = dict(dataset=str(dataset), out=str(out), seq_len=2, layers=1, heads=2, episodes=12,
-                val_episodes=6, epochs=1, batch_size=16, threads=2, dagger=0, dagger_episodes=8)
-    base.update(kw)
-    return PretrainConfig(**base)
+    return small_pretrain_config(dataset, out, **{"dagger_episodes": 8, **kw})
 
 
 def tiny_model(dataset, **kw):
-    cfg = ModelConfig.for_dataset(dataset, seq_len=2, layers=1, heads=2, precision="fp32", **kw)
-    return build_model(cfg, seed=0)
+    return build_model(ModelConfig.for_dataset(dataset, seq_len=2, layers=1, heads=2, precision="fp32", **kw), seed=0)
 
 
 # ---------------------------------------------------------------------- optimal sets
@@ -71,12 +70,12 @@ def test_goal_head_is_trained_by_the_goal_loss(synthetic, tmp_path):
     mb = np.arange(min(16, len(samples)))
     model = tiny_model(synthetic)
     cfg = tiny(synthetic.path, tmp_path)
-    total, act = sample_loss(model, synthetic, samples, mb, cfg)
+    total, act = sample_loss(model, synthetic, samples, mb, cfg.loss, cfg.goal_weight)
     assert total > act  # the goal BCE is added
     total.backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.goal_head.parameters())
     model.zero_grad(set_to_none=True)
-    total, act = sample_loss(model, synthetic, samples, mb, replace(cfg, goal_weight=0.0))
+    total, act = sample_loss(model, synthetic, samples, mb, cfg.loss, 0.0)
     assert total == act
     total.backward()
     assert all(p.grad is None for p in model.goal_head.parameters())
@@ -91,11 +90,11 @@ def test_legacy_configs_have_no_new_switches():
 
 
 def test_target_token_is_the_target_nodes_token(synthetic):
+    from toolkit.models.extractor import target_rows
     from toolkit.models.inputs import gather
-    from toolkit.models.nav import _target_rows
 
     x = torch.randn(3, 2, 22, 5)
-    rows = _target_rows(x, torch.tensor([0, 7, 21]))
+    rows = target_rows(x, torch.tensor([0, 7, 21]))
     torch.testing.assert_close(rows[1], x[1, :, 7])
     model = tiny_model(synthetic).eval()
     plain = tiny_model(synthetic, target_token=False)
@@ -142,6 +141,7 @@ def test_beta_decays():
     assert [beta_for_round(r, 0.5) for r in (1, 2, 3)] == [0.5, 0.25, 0.125]
 
 
+@pytest.mark.slow
 def test_dagger_run_and_resume(synthetic_dataset, tmp_path):
     cfg = tiny(synthetic_dataset, tmp_path / "whole", dagger=2)
     results = pretrain(cfg, progress=False)

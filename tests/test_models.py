@@ -333,10 +333,12 @@ def test_config_roundtrip_and_validation():
     cfg = cfg_of(graph="attention", seq_len=6)
     d = cfg.to_dict()
     assert ModelConfig.from_dict(d) == cfg and isinstance(ModelConfig.from_dict(d).feature_hw, tuple)
-    for bad in (dict(graph="nope"), dict(variant="x"), dict(seq_len=0), dict(d_model=30, heads=4),
-                dict(crg=False, graph="distance"), dict(precision="fp8")):
+    for bad in (dict(graph="nope"), dict(seq_len=0), dict(seq_len=10**8), dict(layers=10**20), dict(d_model=30, heads=4),
+                dict(crg=False, graph="distance"), dict(precision="fp8"), dict(distance_sigma=float("nan"))):
         with pytest.raises(CrgnavError):
             cfg_of(**bad).validate()
+    with pytest.raises(CrgnavError, match="unknown model kind 'x'"):
+        build_model(cfg_of(variant="x"))  # the kind is checked against the registry
     with pytest.raises(CrgnavError):
         ModelConfig.from_dict({**d, "bogus": 1})
 

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from pretrain.train import PretrainConfig, batch_logits, pretrain, validate
+from pretrain.config import PretrainConfig
+from pretrain.train import pretrain
 from pretrain.trajectories import make_samples
+from pretrain.validation import validate
 from toolkit.cli import main
 from toolkit.cliconfig import read_config
 from toolkit.constants import DONE, NUM_MOVEMENT_ACTIONS, TRAIN_MAX_STEPS
@@ -18,17 +20,16 @@ from toolkit.io import load_torch
 from toolkit.logs import scalar_tags
 from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from toolkit.models.inputs import gather, window_ids
+from toolkit.models.nav import window_heads
+from toolkit.testing import small_pretrain_config
 from toolkit.visualize import curve_series
 
 TINY = ["--seq-len", "2", "--layers", "1", "--heads", "2", "--batch-size", "16", "--threads", "2",
-        "--dagger", "0", "--no-progress"]
+        "--dagger", "0", "--no-progress", "--precision", "fp32"]
 
 
 def tiny_config(dataset, out, **kw) -> PretrainConfig:
-    base = dict(dataset=str(dataset), out=str(out), seq_len=2, layers=1, heads=2, episodes=12,
-                val_episodes=6, epochs=1, batch_size=16, threads=2, dagger=0)
-    base.update(kw)
-    return PretrainConfig(**base)
+    return small_pretrain_config(dataset, out, **kw)
 
 
 # ---------------------------------------------------------------------- trajectories
@@ -142,8 +143,8 @@ def test_checkpoint_round_trip(run_dir, synthetic, tmp_path):
     save_checkpoint(tmp_path / "again.pt", "pretrain", model, synthetic)
     again = model_from_checkpoint(load_checkpoint(tmp_path / "again.pt"), synthetic).eval()
     with torch.inference_mode():
-        a = batch_logits(model.eval(), synthetic, val.windows, val.targets)
-        b = batch_logits(again, synthetic, val.windows, val.targets)
+        a = window_heads(model.eval(), synthetic, val.windows, val.targets)[0]
+        b = window_heads(again, synthetic, val.windows, val.targets)[0]
     torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
@@ -213,7 +214,6 @@ def test_existing_run_and_missing_resume_are_refused(run_dir, synthetic_dataset,
 
 
 # ---------------------------------------------------------------------- end to end
-@pytest.mark.slow
 def test_cli_end_to_end_on_smoke(smoke_dataset, tmp_path, capsys):
     out = tmp_path / "smoke"
     assert main(["pretrain", "--dataset", str(smoke_dataset), "--out", str(out), "--episodes", "20",

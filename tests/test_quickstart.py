@@ -4,12 +4,9 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 from toolkit.cli import main
 
 
-@pytest.mark.slow
 def test_quickstart_runs_every_stage_and_writes_the_table(smoke_dataset, tmp_path, capsys):
     out = tmp_path / "qs"
     argv = ["quickstart", "--dataset", str(smoke_dataset), "--out", str(out), "--workers", "2",
@@ -32,4 +29,4 @@ def test_quickstart_runs_every_stage_and_writes_the_table(smoke_dataset, tmp_pat
 def test_quickstart_rejects_an_unknown_preset(tmp_path, capsys):
     assert main(["quickstart", "--preset", "huge", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and "unknown preset" in err
+    assert len(err.strip().splitlines()) == 1 and "--preset" in err and "huge" in err

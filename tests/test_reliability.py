@@ -430,8 +430,7 @@ def test_unexpected_errors_are_one_line_unless_debugging(synthetic_dataset, caps
 
 
 def test_help_documents_debug(capsys):
-    with pytest.raises(SystemExit):
-        main(["--help"])
+    assert main(["--help"]) == 0
     out = capsys.readouterr().out
     assert "--debug" in out and "CRGNAV_DEBUG" in out
 

@@ -109,7 +109,6 @@ def _scene_arrays(path) -> dict:
     return out
 
 
-@pytest.mark.slow
 def test_a_bigger_build_builds_only_the_new_rooms(room, tmp_path):
     grown = tmp_path / "grown.h5"
     shutil.copy(room, grown)

@@ -147,7 +147,8 @@ def _best_view(world: SceneWorld, spec: SceneSpec, obj, free: np.ndarray) -> boo
     return False
 
 
-@pytest.mark.parametrize("image_size", [64, 128, 224])
+@pytest.mark.parametrize("image_size", [64, pytest.param(128, marks=pytest.mark.slow),
+                                        pytest.param(224, marks=pytest.mark.slow)])
 def test_every_object_visible_from_a_free_pose(specs, image_size):
     for rt in ROOM_TYPES:
         for seed in (0, 1):
@@ -275,6 +276,7 @@ def test_cli_error_subprocess(tmp_path):
     assert r.returncode == 2 and len(lines) == 1 and "garage" in lines[0]
 
 
+@pytest.mark.slow
 def test_preview_writes_png(tmp_path):
     out = tmp_path / "sub" / "preview.png"
     assert main(["preview-scene", "--room-type", "bathroom", "--seed", "2", "--out", str(out),

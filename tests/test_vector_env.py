@@ -126,7 +126,6 @@ def test_rgb_array_frames(synthetic):
     assert [f.shape[2] for f in vec.render()] == [3, 3]
 
 
-@pytest.mark.slow
 def test_rgb_array_on_a_real_scene(smoke_dataset):
     env = OfflineNavEnv(smoke_dataset, "val", render_mode="rgb_array")
     env.reset(seed=0)

@@ -12,12 +12,11 @@ import torch
 
 from toolkit.cli import main
 from toolkit.constants import CATEGORIES
+from toolkit.testing import write_checkpoint
 
 PNG = b"\x89PNG\r\n\x1a\n"
 MODEL_FIGURES = ("adjacency", "temporal_attention", "spatial_attention", "region_attention")
 # A small model keeps the checkpoint agent quick; the architecture is the real CRG-TSR.
-SMALL = dict(d_model=32, heads=2, layers=1, hidden=32, ffn_dim=32, bc_hidden=32, baseline_dim=32,
-             precision="fp32")
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -30,13 +29,10 @@ def _one_thread():
 
 
 def _checkpoint(path, dataset_path, **overrides):
-    from toolkit.models import ModelConfig, build_model
-    from toolkit.models.checkpoint import save_checkpoint
     from toolkit.offline.dataset import open_dataset
 
     ds = open_dataset(dataset_path, load_observations=False)
-    save_checkpoint(path, "pretrain", build_model(ModelConfig.for_dataset(ds, **{**SMALL, **overrides}), seed=0), ds)
-    return path
+    return write_checkpoint(path, ds, **{"seq_len": 4, **overrides})
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +142,6 @@ def test_disabled_modules_are_skipped(synthetic_dataset, tmp_path, overrides, sk
         assert not (out / f"{name}.png").exists()
 
 
-@pytest.mark.slow
 def test_smoke_dataset_renders_frames(smoke_dataset, tmp_path):
     """On real rooms the frames are re-rendered from the scene spec and the maps show the room."""
     ckpt = _checkpoint(tmp_path / "dev.pt", smoke_dataset)

@@ -8,9 +8,9 @@
   category is detected in the current frame (``dataset.present[state, target]``); its logit
   is set to -inf before greedy or sampling.
 
-The agents (``pretrain.agent.BCAgent``, ``rl.agent.A3CAgent``) carry ``acting`` and
-``done_mask`` attributes, which :func:`toolkit.evaluate.evaluate_agent` sets; an agent
-without them (random, expert) has no logits and no acting modes.
+Every neural agent (:class:`toolkit.agents.NeuralAgent`) carries ``acting`` and
+``done_mask``; :func:`toolkit.evaluate.evaluate_agent` plays a copy of it with the modes
+asked for. An agent without them (random, expert) has no logits and no acting modes.
 """
 
 from __future__ import annotations

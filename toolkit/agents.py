@@ -1,4 +1,4 @@
-"""Agents for evaluation: ``random``, ``expert``, and checkpoints (via a loader registry).
+"""Agents for evaluation: ``random``, ``expert``, and checkpoints of every training stage.
 
 Evaluation plays all episodes of a split in lockstep over global state ids (see
 :func:`toolkit.evaluate.play_episodes`), so a neural agent runs one forward pass per step on
@@ -16,25 +16,29 @@ the batch of still-running episodes. The protocol::
   first and current state last: feed it to ``toolkit.models.inputs.window_ids`` / ``gather``.
 - returns (b,) int actions in ``constants.ACTIONS`` order.
 
-Checkpoint agents: a checkpoint is a dict with a ``"kind"`` key (``"pretrain"``,
-``"finetune"``, ...). Training packages register a loader for their kind with
-:func:`register_checkpoint_loader`; :func:`load_agent` imports the module named in
-``CHECKPOINT_LOADER_MODULES`` for a kind that is not registered yet, so the pretraining and
-A3C code only has to call ``register_checkpoint_loader`` at import of that module.
+Neural agents (:class:`NeuralAgent`) turn a model's logits into actions by ``acting``
+(sample / greedy) and ``done_mask`` (:mod:`toolkit.acting`); :meth:`NeuralAgent.with_acting`
+gives a copy acting otherwise, sharing the model. A checkpoint is a dict whose ``"kind"``
+names the stage that wrote it; :data:`AGENT_KINDS` is the one table of which agent plays
+which kind (:func:`register_agent_kind` adds one from outside crgnav).
 """
 
 from __future__ import annotations
 
-import importlib
+import copy
 from collections.abc import Callable
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from toolkit.acting import check_acting, choose_actions, done_allowed, seeded_generator
 from toolkit.constants import NUM_ACTIONS
 from toolkit.errors import CrgnavError
 from toolkit.offline.expert import optimal_actions
+
+if TYPE_CHECKING:  # torch is imported where it is used: ``toolkit evaluate --help`` stays quick
+    import torch
 
 
 class Agent(Protocol):
@@ -76,19 +80,138 @@ class ExpertAgent:
         return optimal_actions(self.dataset, states, targets)
 
 
-# kind -> fn(checkpoint dict, dataset, seed, path) -> Agent
-CheckpointLoader = Callable[[dict, object, int, Path], Agent]
-CHECKPOINT_LOADERS: dict[str, CheckpointLoader] = {}
-# kind -> module that registers its loader when imported (imported lazily, on first use)
-CHECKPOINT_LOADER_MODULES: dict[str, str] = {"pretrain": "pretrain.agent", "finetune": "rl.agent"}
+# ---------------------------------------------------------------------- neural agents
+class NeuralAgent:
+    """A model acting on windows of the last L observations of every running episode.
+
+    Subclasses say how the logits come about (:meth:`logits`) and what memory an episode
+    carries (:meth:`begin`). ``acting``: ``"sample"`` (a draw from the softmax with the
+    agent's generator, seeded by :meth:`reset`) or ``"greedy"`` (argmax); ``done_mask``:
+    Done only where the target is detected. The model's train/eval mode is the caller's.
+    """
+
+    def __init__(self, model, dataset, name: str, acting: str = "sample", done_mask: bool = False) -> None:
+        self.model = model
+        self.dataset = dataset
+        self.name = name
+        self.seq_len = model.config.seq_len
+        self.acting = check_acting(acting)
+        self.done_mask = bool(done_mask)
+        self.generator = seeded_generator(0)
+
+    def with_acting(self, acting: str, done_mask: bool) -> NeuralAgent:
+        """A copy of this agent that acts by ``acting`` and ``done_mask`` (the model is shared)."""
+        other = copy.copy(self)
+        other.acting, other.done_mask = check_acting(acting), bool(done_mask)
+        return other
+
+    def reset(self, targets: np.ndarray, seed: int) -> None:
+        self.generator = seeded_generator(seed)
+        self.begin(len(targets))
+
+    def begin(self, episodes: int) -> None:
+        """``episodes`` episodes begin: set up their memory (none by default)."""
+
+    def act(self, rows, states, targets, prev_actions, history) -> np.ndarray:
+        from toolkit.models.inputs import window_ids
+
+        windows = np.stack([window_ids(history[r], self.seq_len) for r in np.asarray(rows).tolist()])  # (b, L)
+        return self.act_on_windows(np.asarray(rows, np.int64), windows, states, targets, prev_actions)
+
+    def act_on_windows(self, rows: np.ndarray, windows: np.ndarray, states, targets,
+                       prev_actions=None) -> np.ndarray:
+        """Actions (b,) for the windows (b, L) of global state ids of episodes ``rows``
+        (``prev_actions`` None: -1, none, for every row)."""
+        import torch
+
+        targets = np.asarray(targets, dtype=np.int64)
+        prev = np.full(len(rows), -1, np.int64) if prev_actions is None else np.asarray(prev_actions, np.int64)
+        with torch.inference_mode():
+            logits = self.logits(rows, windows, targets, prev)  # (b, 6)
+        allowed = done_allowed(self.dataset, states, targets) if self.done_mask else None
+        return choose_actions(logits, self.acting, self.generator, allowed)
+
+    def logits(self, rows: np.ndarray, windows: np.ndarray, targets: np.ndarray,
+               prev_actions: np.ndarray) -> torch.Tensor:
+        """Logits (b, 6) of the episodes ``rows``."""
+        raise NotImplementedError
 
 
-def register_checkpoint_loader(kind: str, fn: CheckpointLoader) -> None:
-    """Make :func:`load_agent` turn checkpoints with ``ckpt["kind"] == kind`` into agents."""
-    CHECKPOINT_LOADERS[kind] = fn
+class BCAgent(NeuralAgent):
+    """A pretraining checkpoint: acts on ``model.imitation_heads`` (the action head on F at
+    the last frame), in chunks of ``batch_size`` windows to bound the memory."""
+
+    def __init__(self, model, dataset, name: str = "pretrain", acting: str = "sample",
+                 done_mask: bool = False, batch_size: int = 256) -> None:
+        super().__init__(model, dataset, name, acting, done_mask)
+        self.batch_size = batch_size
+
+    def logits(self, rows, windows, targets, prev_actions):
+        import torch
+
+        from toolkit.models.nav import window_heads
+
+        return torch.cat([window_heads(self.model, self.dataset, windows[i : i + self.batch_size],
+                                       targets[i : i + self.batch_size])[0]
+                          for i in range(0, len(windows), self.batch_size)])  # (b, 6)
 
 
-def checkpoint_agent(path: str | Path, dataset, seed: int = 0, device=None) -> Agent:
+class A3CAgent(NeuralAgent):
+    """A fine-tuning checkpoint: acts on the policy's logits. The LSTM state is kept as
+    (layers, B, H) for all B episodes and indexed by ``rows``; a previous action of -1 (the
+    evaluator's "none") becomes the embedding row 6."""
+
+    def __init__(self, model, dataset, name: str = "a3c", acting: str = "sample", done_mask: bool = False) -> None:
+        super().__init__(model, dataset, name, acting, done_mask)
+
+    def begin(self, episodes: int) -> None:
+        self.state = self.model.initial_state(episodes)
+
+    def logits(self, rows, windows, targets, prev_actions):
+        import torch
+
+        from toolkit.device import module_device, to_device
+        from toolkit.models.inputs import gather
+
+        device = module_device(self.model)
+        rows_t = torch.as_tensor(rows, device=device)
+        obs = to_device(gather(self.dataset, windows, targets), device)
+        rep = self.model.represent(obs)  # (b, 1, D)
+        prev = np.where(prev_actions < 0, NUM_ACTIONS, prev_actions)
+        prev = torch.as_tensor(prev, dtype=torch.int64, device=device)[:, None]  # (b, 1)
+        h, c = self.state[0][:, rows_t], self.state[1][:, rows_t]
+        logits, _, (h, c) = self.model.policy(rep, prev, obs.target, (h, c))
+        self.state[0][:, rows_t] = h
+        self.state[1][:, rows_t] = c
+        return logits[:, 0]
+
+
+# ---------------------------------------------------------------------- checkpoints
+# checkpoint kind -> fn(checkpoint dict, dataset, path) -> the agent that plays it
+AgentLoader = Callable[[dict, object, Path], Agent]
+
+
+def _model_agent(agent_class: type[NeuralAgent], label: str) -> AgentLoader:
+    def load(ckpt: dict, dataset, path: Path) -> Agent:
+        from toolkit.models.checkpoint import model_from_checkpoint
+
+        model = model_from_checkpoint(ckpt, dataset, source=path).eval()
+        return agent_class(model, dataset, name=f"{label}:{Path(path).name}")
+    return load
+
+
+AGENT_KINDS: dict[str, AgentLoader] = {
+    "pretrain": _model_agent(BCAgent, "pretrain"),  # toolkit pretrain: the imitation heads
+    "finetune": _model_agent(A3CAgent, "a3c"),  # toolkit finetune: the A3C policy
+}
+
+
+def register_agent_kind(kind: str, loader: AgentLoader) -> None:
+    """Make :func:`load_agent` play checkpoints with ``ckpt["kind"] == kind`` by ``loader``."""
+    AGENT_KINDS[kind] = loader
+
+
+def checkpoint_agent(path: str | Path, dataset, device=None) -> Agent:
     """Load a checkpoint and dispatch on its ``"kind"``. Mismatches are a CrgnavError.
 
     ``dataset`` may be any dataset with the checkpoint's observation contract
@@ -103,16 +226,11 @@ def checkpoint_agent(path: str | Path, dataset, seed: int = 0, device=None) -> A
     ckpt = load_torch(path)
     if not isinstance(ckpt, dict) or "kind" not in ckpt:
         raise CrgnavError(f"{path} is not a crgnav agent checkpoint (no 'kind' key)")
-    kind = str(ckpt["kind"])
-    if kind not in CHECKPOINT_LOADERS and kind in CHECKPOINT_LOADER_MODULES:
-        try:
-            importlib.import_module(CHECKPOINT_LOADER_MODULES[kind])
-        except ImportError as exc:
-            raise CrgnavError(f"cannot load {kind!r} checkpoints: {exc}") from None
-    if kind not in CHECKPOINT_LOADERS:
-        raise CrgnavError(f"{path}: no agent loader for checkpoint kind {kind!r}")
+    kind = ckpt["kind"]
+    if not isinstance(kind, str) or kind not in AGENT_KINDS:
+        raise CrgnavError(f"{path}: no agent plays checkpoints of kind {kind!r} (known: {', '.join(AGENT_KINDS)})")
     check_compatible(ckpt, dataset, path)  # the same observations; the rooms may differ
-    agent = CHECKPOINT_LOADERS[kind](ckpt, dataset, seed, path)
+    agent = AGENT_KINDS[kind](ckpt, dataset, path)
     if device is not None and hasattr(agent, "model"):
         agent.model.to(device)
     return agent
@@ -125,7 +243,7 @@ def load_agent(spec: str, dataset, seed: int = 0, device=None) -> Agent:
     if spec == "expert":
         return ExpertAgent(dataset)
     if Path(spec).is_file():
-        return checkpoint_agent(spec, dataset, seed, device)
+        return checkpoint_agent(spec, dataset, device)
     if Path(spec).suffix or "/" in spec or Path(spec).exists():  # meant as a path
         raise CrgnavError(f"checkpoint not found: {spec}" if not Path(spec).exists()
                           else f"{spec} is not a checkpoint file")

@@ -26,6 +26,8 @@ if TYPE_CHECKING:
     import torch
 
 COLLECTIVE_TIMEOUT_MIN = 60  # how long a rank waits for the others at a collective
+RENDEZVOUS_TIMEOUT_S = 300  # how long a rank waits for the others to start
+RENDEZVOUS_TIMEOUT_ENV = "CRGNAV_RENDEZVOUS_TIMEOUT"
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,73 @@ def launched_by_torchrun() -> bool:
     return "RANK" in os.environ and "WORLD_SIZE" in os.environ
 
 
+def torchrun_ranks() -> tuple[int, int, int]:
+    """(RANK, WORLD_SIZE, LOCAL_RANK) from torchrun's variables, checked: integers,
+    0 <= RANK < WORLD_SIZE, and MASTER_ADDR / MASTER_PORT present; else one CrgnavError
+    naming the variable (a rank outside the world would wait for peers that never come)."""
+    def number(name: str, default: str | None = None) -> int:
+        text = os.environ.get(name, default)
+        if text is None:
+            raise CrgnavError(f"torchrun variable {name} is not set (RANK and WORLD_SIZE are: "
+                              "start the run with torchrun, or unset them for one process)")
+        try:
+            return int(text)
+        except ValueError:
+            raise CrgnavError(f"torchrun variable {name}={text!r} is not an integer") from None
+
+    rank, world, local = number("RANK"), number("WORLD_SIZE"), number("LOCAL_RANK", "0")
+    if world < 1 or not 0 <= rank < world:
+        raise CrgnavError(f"torchrun variables RANK={rank}, WORLD_SIZE={world}: need 0 <= RANK < WORLD_SIZE")
+    if local < 0:
+        raise CrgnavError(f"torchrun variable LOCAL_RANK={local} is negative")
+    if not os.environ.get("MASTER_ADDR"):
+        raise CrgnavError("torchrun variable MASTER_ADDR is not set (RANK and WORLD_SIZE are)")
+    port = number("MASTER_PORT")
+    if not 0 < port < 65536:
+        raise CrgnavError(f"torchrun variable MASTER_PORT={port} is not a port")
+    return rank, world, local
+
+
+def _rendezvous(rank: int, world: int):
+    """The run's TCPStore (torchrun's agent store, or rank 0's), once every rank has checked
+    in: a rank that does not come within :func:`rendezvous_timeout` is one CrgnavError
+    naming the missing ranks, instead of a wait of the collective timeout (an hour)."""
+    import torch.distributed as dist
+
+    host, port = os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"])
+    wait = datetime.timedelta(seconds=rendezvous_timeout())
+    agent_store = os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"  # torchrun hosts it
+    try:
+        store = dist.TCPStore(host, port, world, is_master=rank == 0 and not agent_store, timeout=wait,
+                              wait_for_workers=False)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise CrgnavError(f"rank {rank}/{world}: no rendezvous store at {host}:{port} within "
+                          f"{wait.total_seconds():g} s ({' '.join(str(exc).split())[:160]})") from None
+    joined = dist.PrefixStore(f"crgnav/{os.environ.get('TORCHELASTIC_RESTART_COUNT', '0')}/joined", store)
+    joined.set(str(rank), "1")
+    try:
+        joined.wait([str(r) for r in range(world)], wait)
+    except (RuntimeError, ValueError, OSError):
+        missing = [r for r in range(world) if not joined.check([str(r)])]
+        raise CrgnavError(f"rank {rank}/{world}: ranks {', '.join(map(str, missing))} did not join within "
+                          f"{wait.total_seconds():g} s (start every rank, e.g. with torchrun; "
+                          f"{RENDEZVOUS_TIMEOUT_ENV} sets the wait)") from None
+    return store
+
+
+def rendezvous_timeout() -> float:
+    """Seconds a rank waits for the others to join (``CRGNAV_RENDEZVOUS_TIMEOUT``, default
+    :data:`RENDEZVOUS_TIMEOUT_S`)."""
+    text = os.environ.get(RENDEZVOUS_TIMEOUT_ENV, str(RENDEZVOUS_TIMEOUT_S))
+    try:
+        value = float(text)
+    except ValueError:
+        raise CrgnavError(f"{RENDEZVOUS_TIMEOUT_ENV}={text!r} is not a number of seconds") from None
+    if not 0 < value < float("inf"):
+        raise CrgnavError(f"{RENDEZVOUS_TIMEOUT_ENV}={text!r} must be a positive number of seconds")
+    return value
+
+
 def init(device_spec: str = "auto") -> Context:
     """Join the run's process group (under torchrun) and resolve this rank's device.
 
@@ -79,8 +148,7 @@ def init(device_spec: str = "auto") -> Context:
 
     if not launched_by_torchrun():
         return Context(0, 1, 0, resolve_device(device_spec), None)
-    rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
-    local = int(os.environ.get("LOCAL_RANK", 0))
+    rank, world, local = torchrun_ranks()
     device = resolve_device(device_spec)
     if device.type == "cuda":
         if str(device_spec).strip().lower() in ("auto", "cuda"):
@@ -88,13 +156,15 @@ def init(device_spec: str = "auto") -> Context:
         torch.cuda.set_device(device)
     backend = "nccl" if device.type == "cuda" else "gloo"
     if not dist.is_initialized():
+        store = _rendezvous(rank, world)
         try:
             # the other ranks wait while rank 0 validates or rolls out DAgger's episodes alone
-            dist.init_process_group(backend, timeout=datetime.timedelta(minutes=COLLECTIVE_TIMEOUT_MIN),
+            dist.init_process_group(backend, store=store, rank=rank, world_size=world,
+                                    timeout=datetime.timedelta(minutes=COLLECTIVE_TIMEOUT_MIN),
                                     device_id=device if device.type == "cuda" else None)
-        except (RuntimeError, ValueError) as exc:
+        except (RuntimeError, ValueError, OSError) as exc:
             raise CrgnavError(f"rank {rank}/{world}: cannot join the process group ({backend}): "
-                              f"{str(exc).splitlines()[0]}") from None
+                              f"{' '.join(str(exc).split())[:200]}") from None
     return Context(rank, world, local, device, backend)
 
 

@@ -23,12 +23,13 @@ training loops.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 
 import numpy as np
 
 from toolkit.acting import ACTING_MODES, check_acting
+from toolkit.cliconfig import add_dataclass_arguments, check_fields, dataclass_from_args, option
 from toolkit.constants import SPLITS, max_episode_steps
-from toolkit.device import DEVICE_CHOICES_HELP
 from toolkit.errors import CrgnavError
 from toolkit.metrics import (
     EpisodeResult,
@@ -38,15 +39,16 @@ from toolkit.metrics import (
     format_table,
     summarize,
 )
+from toolkit.offline.dataset import FEATURES_MODES
 
 
-def _dataset(dataset, split: str):
+def _dataset(dataset, split: str, features: str = "auto"):
     from toolkit.offline.dataset import OfflineDataset, open_dataset
 
     if split not in SPLITS:
         raise CrgnavError(f"unknown split {split!r}; choose from {', '.join(SPLITS)}")
     if not isinstance(dataset, OfflineDataset):
-        dataset = open_dataset(dataset, splits=(split,), load_observations=True)
+        dataset = open_dataset(dataset, splits=(split,), load_observations=True, features=features)
     return dataset
 
 
@@ -121,8 +123,9 @@ def play_episodes(dataset, split: str, agent, seed: int, episodes: np.ndarray,
 
 
 def has_acting(agent) -> bool:
-    """Whether ``agent`` turns logits into actions with acting modes (checkpoint agents)."""
-    return hasattr(agent, "acting") and hasattr(agent, "done_mask")
+    """Whether ``agent`` turns logits into actions with acting modes (a
+    :class:`~toolkit.agents.NeuralAgent`: checkpoint agents)."""
+    return callable(getattr(agent, "with_acting", None))
 
 
 def evaluate_agent(dataset, split: str, agent, runs: int = 1, seed: int = 0,
@@ -131,10 +134,10 @@ def evaluate_agent(dataset, split: str, agent, runs: int = 1, seed: int = 0,
     """Mean and std over ``runs`` of every metric on the split's fixed episodes.
 
     ``dataset``: a path or an :class:`OfflineDataset`; ``agent``: an agent object or a
-    :func:`toolkit.agents.load_agent` spec. ``acting`` (``"sample"`` or ``"greedy"``) and
-    ``done_mask`` are set on an agent with those attributes for this evaluation (and put
-    back after it); an agent without them (random, expert) ignores ``acting``, and
-    ``done_mask=True`` is a CrgnavError for it. A greedy checkpoint agent is deterministic,
+    :func:`toolkit.agents.load_agent` spec. A neural agent plays as a copy acting by
+    ``acting`` (``"sample"`` or ``"greedy"``) and ``done_mask``
+    (:meth:`~toolkit.agents.NeuralAgent.with_acting`); an agent without acting modes
+    (random, expert) ignores ``acting``, and ``done_mask=True`` is a CrgnavError for it. A greedy checkpoint agent is deterministic,
     so it plays once whatever ``runs`` says. ``device``: where a checkpoint given as a spec
     computes (:func:`toolkit.device.resolve_device`; None: the CPU).
 
@@ -159,20 +162,15 @@ def evaluate_agent(dataset, split: str, agent, runs: int = 1, seed: int = 0,
     played = 1 if neural and acting == "greedy" else runs
     from tqdm.auto import tqdm
 
-    saved = (agent.acting, agent.done_mask) if neural else None
+    if neural:
+        agent = agent.with_acting(acting, done_mask)
     summaries, breakdowns = [], []
-    try:
-        if neural:
-            agent.acting, agent.done_mask = acting, bool(done_mask)
-        with tqdm(total=played * len(episodes), unit="episode", desc=f"evaluate {split}",
-                  disable=None if progress else True, leave=False) as bar:
-            for r in range(played):
-                results = play_episodes(dataset, split, agent, seed + r, episodes, bar)
-                summaries.append(summarize(results))
-                breakdowns.append(failure_breakdown(results))
-    finally:
-        if saved is not None:
-            agent.acting, agent.done_mask = saved
+    with tqdm(total=played * len(episodes), unit="episode", desc=f"evaluate {split}",
+              disable=None if progress else True, leave=False) as bar:
+        for r in range(played):
+            results = play_episodes(dataset, split, agent, seed + r, episodes, bar)
+            summaries.append(summarize(results))
+            breakdowns.append(failure_breakdown(results))
     out = aggregate_runs(summaries)
     out["per_run"] = [s["overall"] for s in summaries]
     out["failures"] = aggregate_failures(breakdowns)
@@ -204,57 +202,72 @@ def json_payload(result: dict, *, agent: str, dataset_path, dataset, split: str,
 
 
 # ---------------------------------------------------------------------- CLI
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Options of ``toolkit evaluate`` (field docstrings are the ``--help`` texts)."""
+
+    dataset: str = ""
+    """dataset file (HDF5)"""
+    agent: str = option("", metavar="AGENT")
+    """'random', 'expert' or a checkpoint file"""
+    split: str = "val"
+    """the split whose fixed episodes are played: val or test (train has none)"""
+    runs: int = option(1, min=1, max=1000)
+    """repeat R times with seeds S..S+R-1 (a greedy checkpoint agent runs once)"""
+    seed: int = option(0, min=0)
+    """seed of the first run"""
+    json: str | None = option(None, metavar="OUT")
+    """also write the results as JSON to this file (atomic; it records this config too)"""
+    episodes_limit: int | None = option(None, min=1)
+    """only the first K episodes of the split (a quick look)"""
+    acting: str = option("sample", choices=ACTING_MODES)
+    """checkpoint agents: sample from the policy's softmax, seeded per run, or greedy argmax
+    (deterministic: one run)"""
+    done_mask: bool = False
+    """checkpoint agents: forbid Done unless the target is detected in the frame"""
+    device: str = "auto"
+    """where a checkpoint agent's model runs: auto (CUDA when present, else the CPU), cpu,
+    cuda or cuda:N"""
+    features: str = option("auto", choices=FEATURES_MODES)
+    """where the backbone maps are read from: memory, file (on demand) or auto (memory when
+    they fit); also the environment variable CRGNAV_FEATURES"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, help="dataset file (HDF5)")
-    parser.add_argument("--split", default="val", help="val or test (default val); train has no fixed episodes")
-    parser.add_argument("--agent", required=True, help="'random', 'expert' or a checkpoint file")
-    parser.add_argument("--runs", type=int, default=1,
-                        help="repeat R times with seeds S..S+R-1 (default 1; a greedy checkpoint agent runs once)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
-    parser.add_argument("--json", default=None, metavar="OUT", help="also write the results as JSON (atomic)")
-    parser.add_argument("--episodes-limit", type=int, default=None, metavar="K",
-                        help="only the first K episodes of the split (a quick look)")
-    parser.add_argument("--acting", choices=ACTING_MODES, default="sample",
-                        help="checkpoint agents: sample from the policy's softmax, seeded per run "
-                             "(default), or greedy argmax (deterministic: one run)")
-    parser.add_argument("--done-mask", action="store_true",
-                        help="checkpoint agents: forbid Done unless the target is detected in the frame")
-    parser.add_argument("--device", default="auto", help="where a checkpoint agent's model runs: " + DEVICE_CHOICES_HELP)
+    add_dataclass_arguments(parser, EvaluateConfig, required=("dataset", "agent"))
 
 
 def run(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
     from toolkit.device import resolve_device
     from toolkit.io import check_output_file, write_json
 
-    device = resolve_device(args.device)  # an unavailable device fails before any work
-    if args.seed < 0:
-        raise CrgnavError(f"--seed must be >= 0, got {args.seed}")
-    if args.runs < 1:
-        raise CrgnavError(f"--runs must be at least 1, got {args.runs}")
-    if args.episodes_limit is not None and args.episodes_limit < 1:
-        raise CrgnavError(f"--episodes-limit must be at least 1, got {args.episodes_limit}")
-    if args.json:
-        check_output_file(args.json, "--json")  # fail before the evaluation, not after
-    dataset = _dataset(args.dataset, args.split)
-    split_episodes(dataset, args.split, args.episodes_limit)
+    cfg = check_fields(dataclass_from_args(EvaluateConfig, args))
+    device = resolve_device(cfg.device)  # an unavailable device fails before any work
+    if cfg.json:
+        check_output_file(cfg.json, "--json")  # fail before the evaluation, not after
+    dataset = _dataset(cfg.dataset, cfg.split, cfg.features)
+    split_episodes(dataset, cfg.split, cfg.episodes_limit)
     from toolkit.agents import load_agent
 
-    agent = load_agent(args.agent, dataset, args.seed, device)
-    result = evaluate_agent(dataset, args.split, agent, runs=args.runs, seed=args.seed,
-                            episodes_limit=args.episodes_limit, progress=True,
-                            acting=args.acting, done_mask=args.done_mask)
-    if result["runs"] < args.runs:
-        print(f"note: greedy acting is deterministic, so 1 run instead of {args.runs} (use --acting sample "
+    agent = load_agent(cfg.agent, dataset, cfg.seed, device)
+    result = evaluate_agent(dataset, cfg.split, agent, runs=cfg.runs, seed=cfg.seed,
+                            episodes_limit=cfg.episodes_limit, progress=True,
+                            acting=cfg.acting, done_mask=cfg.done_mask)
+    if result["runs"] < cfg.runs:
+        print(f"note: greedy acting is deterministic, so 1 run instead of {cfg.runs} (use --acting sample "
               "for the spread over runs)")
     if result["acting"] is None:
         mode = "acting n/a"
     else:
         mode = f"acting {result['acting']}, done mask {'on' if result['done_mask'] else 'off'}"
-    title = f"{args.agent} on {args.dataset} [{args.split}], {mode}, {result['runs']} run(s), seed {args.seed}"
+    title = f"{cfg.agent} on {cfg.dataset} [{cfg.split}], {mode}, {result['runs']} run(s), seed {cfg.seed}"
     print(format_table(result, title=title))
-    if args.json:
-        payload = json_payload(result, agent=args.agent, dataset_path=args.dataset, dataset=dataset,
-                               split=args.split, seed=args.seed, episodes_limit=args.episodes_limit)
-        write_json(args.json, payload)
-        print(f"wrote {args.json}")
+    if cfg.json:
+        payload = json_payload(result, agent=cfg.agent, dataset_path=cfg.dataset, dataset=dataset,
+                               split=cfg.split, seed=cfg.seed, episodes_limit=cfg.episodes_limit)
+        payload["config"] = asdict(cfg)
+        write_json(cfg.json, payload)
+        print(f"wrote {cfg.json}")
     return 0

@@ -20,8 +20,11 @@ def ensure_writable_dir(path: Path) -> None:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CrgnavError(f"cannot create folder {parent}: {exc.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise CrgnavError(f"folder {parent} is not writable")
+    try:  # a real write: access() says yes to root everywhere, /proc and read-only mounts included
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        raise CrgnavError(f"folder {parent} is not writable ({exc.strerror or exc})") from None
 
 
 def check_output_file(path: str | os.PathLike, flag: str = "--out") -> Path:
@@ -83,6 +86,23 @@ def save_torch(path: str | os.PathLike, obj: Any) -> None:
         torch.save(obj, tmp)
 
 
+def check_zip_members(path: Path) -> None:
+    """A torch file is a zip archive with a CRC-32 per member: recompute them all, so that a
+    flipped byte inside a weight is an error instead of a model that loads and scores."""
+    import zipfile
+
+    if not zipfile.is_zipfile(path):
+        return  # torch's legacy format, or not a torch file: torch.load says which
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise CrgnavError(f"{path} is not a readable checkpoint ({' '.join(str(exc).split())[:120]})") from None
+    if bad is not None:
+        raise CrgnavError(f"{path} is corrupt: its member {bad} fails its CRC check (a damaged copy; "
+                          "copy it again or use another checkpoint)")
+
+
 def load_torch(path: str | os.PathLike) -> Any:
     """Load a checkpoint safely: ``weights_only=True`` can never execute code from the file."""
     import pickle
@@ -92,6 +112,7 @@ def load_torch(path: str | os.PathLike) -> Any:
     path = Path(path)
     if not path.is_file():
         raise CrgnavError(f"checkpoint not found: {path}")
+    check_zip_members(path)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:  # objects beyond tensors, numbers, strings, lists and dicts

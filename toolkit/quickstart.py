@@ -21,8 +21,10 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args, option
 from toolkit.errors import CrgnavError
 
 # Budgets per preset (docs/design.md, "The recipe", has the measurements behind them).
@@ -40,54 +42,92 @@ BUDGETS = {
 }
 
 
+@dataclass(frozen=True)
+class QuickstartConfig:
+    """Options of ``toolkit quickstart``; the budget fields left unset take the preset's
+    (:data:`BUDGETS`)."""
+
+    preset: str = option("smoke", choices=tuple(BUDGETS))
+    """dataset preset"""
+    out: str | None = None
+    """run folder (default runs/quickstart-PRESET); its config.toml records these options"""
+    dataset: str | None = None
+    """dataset file (default datasets/build/PRESET.h5)"""
+    workers: int = option(default_factory=lambda: os.cpu_count() or 1, min=1)
+    """processes for the build and A3C"""
+    seed: int = option(0, min=0)
+    """seed of every stage"""
+    pretrain_episodes: int | None = option(None, min=1)
+    """expert trajectories for pretraining"""
+    pretrain_epochs: int | None = option(None, min=1)
+    """pretraining epochs"""
+    dagger: int | None = option(None, min=0)
+    """DAgger rounds after the expert round"""
+    dagger_episodes: int | None = option(None, min=1)
+    """rollouts per DAgger round"""
+    finetune_steps: int | None = option(None, min=1)
+    """A3C environment steps"""
+    finetune_lr: float | None = option(None, above=0.0)
+    """A3C learning rate of the policy (default: toolkit finetune's --lr)"""
+    runs: int | None = option(None, min=1)
+    """sampled evaluation runs per agent"""
+    figures: bool = True
+    """draw the figures (toolkit visualize)"""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="smoke", help="dataset preset: smoke, standard or paper (default smoke)")
-    p.add_argument("--out", type=Path, help="run folder (default runs/quickstart-PRESET)")
-    p.add_argument("--dataset", type=Path, help="dataset file (default datasets/build/PRESET.h5)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes for the build and A3C")
-    p.add_argument("--seed", type=int, default=0, help="seed of every stage (default 0)")
-    p.add_argument("--pretrain-episodes", type=int, help="expert trajectories for pretraining")
-    p.add_argument("--pretrain-epochs", type=int, help="pretraining epochs")
-    p.add_argument("--dagger", type=int, help="DAgger rounds after the expert round")
-    p.add_argument("--dagger-episodes", type=int, help="rollouts per DAgger round")
-    p.add_argument("--finetune-steps", type=int, help="A3C environment steps")
-    p.add_argument("--finetune-lr", type=float, help="A3C learning rate of the policy (default: toolkit finetune's --lr)")
-    p.add_argument("--runs", type=int, help="sampled evaluation runs per agent")
-    p.add_argument("--no-figures", action="store_true", help="skip toolkit visualize")
+    add_dataclass_arguments(p, QuickstartConfig, required=())
 
 
-def _stage(name: str, argv: list[str]) -> None:
-    from toolkit.cli import main
+def _stage(module, argv: list[str]) -> None:
+    """Run one command (its module's ``add_arguments`` / ``run``, as ``toolkit NAME argv``
+    would) and stop the quick start on its failure (its one error line is printed)."""
+    from toolkit.cliconfig import OneLineParser
+    from toolkit.errors import report_errors
 
+    name = argv[0]
     print(f"\n== {name}: toolkit {' '.join(argv)}", flush=True)
-    code = main(argv)
+    parser = OneLineParser(prog=f"toolkit {name}")
+    module.add_arguments(parser)
+    try:
+        args = parser.parse_args(argv[1:])
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    else:
+        code = report_errors(f"toolkit {name}", lambda: int(module.run(args) or 0))
     if code != 0:
         raise CrgnavError(f"stage {name!r} failed (exit status {code}); fix it and rerun to continue")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.preset not in BUDGETS:
-        raise CrgnavError(f"unknown preset {args.preset!r}; choose from {', '.join(BUDGETS)}")
+    from pretrain import train as pretrain_train
+    from rl import train as rl_train
+    from toolkit import visualize
+    from toolkit.cliconfig import save_run_config
+    from toolkit.offline import build
+
+    args = dataclass_from_args(QuickstartConfig, args)
     budget = dict(BUDGETS[args.preset])
     for key in budget:
         if getattr(args, key, None) is not None:
             budget[key] = getattr(args, key)
-    out = args.out or Path("runs") / f"quickstart-{args.preset}"
-    dataset = args.dataset or Path("datasets/build") / f"{args.preset}.h5"
+    out = Path(args.out or Path("runs") / f"quickstart-{args.preset}")
+    dataset = Path(args.dataset or Path("datasets/build") / f"{args.preset}.h5")
     pre, fine, figures = out / "pretrain", out / "finetune", out / "figures"
     seed = str(args.seed)
     started = time.perf_counter()
+    save_run_config(out, args, "toolkit quickstart")
 
-    _stage("build", ["build-dataset", "--preset", args.preset, "--out", str(dataset),
+    _stage(build, ["build-dataset", "--preset", args.preset, "--out", str(dataset),
                      "--workers", str(args.workers)])  # the longest stage: its progress bar shows
     if not (pre / "results.json").exists():
-        _stage("pretrain", ["pretrain", "--dataset", str(dataset), "--out", str(pre), "--seed", seed,
+        _stage(pretrain_train, ["pretrain", "--dataset", str(dataset), "--out", str(pre), "--seed", seed,
                             "--episodes", str(budget["pretrain_episodes"]),
                             "--epochs", str(budget["pretrain_epochs"]), "--dagger", str(budget["dagger"]),
                             "--dagger-episodes", str(budget["dagger_episodes"]),
                             *(["--resume"] if (pre / "last.pt").exists() else [])])
     if not (fine / "results.json").exists():
-        _stage("finetune", ["finetune", "--dataset", str(dataset), "--init", str(pre / "best.pt"),
+        _stage(rl_train, ["finetune", "--dataset", str(dataset), "--init", str(pre / "best.pt"),
                             "--out", str(fine), "--seed", seed, "--workers", str(args.workers),
                             "--steps", str(budget["finetune_steps"]), "--freeze-extractor",
                             "--value-warmup", "10",
@@ -97,13 +137,13 @@ def run(args: argparse.Namespace) -> int:
     table = evaluate_all(dataset, out, {"Random": "random", "Pretrained (behaviour cloning + DAgger)": str(pre / "best.pt"),
                                         "CRG-TSR (pretrained + A3C)": str(fine / "best.pt")},
                          runs=budget["runs"], seed=args.seed)
-    if not args.no_figures:
-        _stage("visualize", ["visualize", "--dataset", str(dataset), "--checkpoint", str(fine / "best.pt"),
+    if args.figures:
+        _stage(visualize, ["visualize", "--dataset", str(dataset), "--checkpoint", str(fine / "best.pt"),
                              "--agents", f"random,expert,{pre / 'best.pt'}", "--split", "test",
                              "--curves", f"pretrained + A3C={fine}", "--seed", seed, "--out", str(figures)])
     print("\n" + table)
     print(f"\nquickstart finished in {(time.perf_counter() - started) / 60:.1f} min: "
-          f"{out / 'results.md'}, {out / 'results.json'}" + ("" if args.no_figures else f", {figures}/"))
+          f"{out / 'results.md'}, {out / 'results.json'}" + (f", {figures}/" if args.figures else ""))
     return 0
 
 

@@ -246,3 +246,47 @@ def write_synthetic_dataset(
                            "spec": json.dumps({"layout": list(layout)})}
             schema.write_scene(fh, scene_id, scene_attrs, arrays, names, episodes, compression="gzip")
     return path
+
+
+# ---------------------------------------------------------------------- small models and runs
+# A model small enough to train in a test in seconds; every switch keeps its default.
+SMALL_MODEL: dict = dict(d_model=32, heads=2, layers=1, hidden=32, ffn_dim=32, bc_hidden=32, baseline_dim=32,
+                         precision="fp32", seq_len=2)
+# ``toolkit pretrain`` options for a run of seconds on the synthetic dataset (with SMALL_MODEL's
+# architecture flags where a test passes them)
+SMALL_PRETRAIN: dict = dict(seq_len=2, layers=1, heads=2, episodes=12, val_episodes=6, epochs=1, dagger=0,
+                            batch_size=16, threads=2, precision="fp32", progress=False)
+
+
+def small_model(dataset, seed: int | None = 0, **overrides):
+    """A :data:`SMALL_MODEL` NavModel with ``dataset``'s dimensions (``overrides`` replace fields)."""
+    from toolkit.models import ModelConfig, build_model
+
+    return build_model(ModelConfig.for_dataset(dataset, **{**SMALL_MODEL, **overrides}), seed=seed)
+
+
+def write_checkpoint(path: str | Path, dataset, kind: str = "pretrain", model=None, **overrides) -> Path:
+    """A checkpoint of ``kind`` for ``dataset`` (its observation contract) holding ``model``
+    (default: a fresh :func:`small_model` with ``overrides``), as the trainers write them."""
+    from toolkit.models.checkpoint import save_checkpoint
+
+    save_checkpoint(path, kind, model if model is not None else small_model(dataset, **overrides), dataset)
+    return Path(path)
+
+
+def tiny_recipe(**overrides):
+    """A real (PyBullet) recipe of two small rooms per split at 48 px: a build of seconds."""
+    from dataclasses import replace
+
+    from toolkit.offline.presets import BuildConfig
+
+    base = BuildConfig(preset="tiny", train_scenes=1, val_scenes=1, test_scenes=0, image_size=48,
+                       size_scale=0.5, episodes_per_scene=6, room_types=("kitchen", "bathroom"))
+    return replace(base, **overrides)
+
+
+def small_pretrain_config(dataset, out, **overrides):
+    """A :data:`SMALL_PRETRAIN` ``PretrainConfig`` for ``dataset`` into ``out``."""
+    from pretrain.config import PretrainConfig
+
+    return PretrainConfig(**{**SMALL_PRETRAIN, "dataset": str(dataset), "out": str(out), **overrides})

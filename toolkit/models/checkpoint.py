@@ -69,6 +69,9 @@ def check_compatible(checkpoint: dict, dataset, source: str | Path | None = None
     name = f"{source}" if source is not None else "the checkpoint"
     have = observation_contract(dataset)
     want = checkpoint.get("observation_contract")
+    if want is not None and not isinstance(want, dict):
+        raise CrgnavError(f"{name}: its observation_contract is a {type(want).__name__}, expected a dict "
+                          "(not a checkpoint crgnav wrote)")
     legacy = want is None
     if legacy:
         cfg = checkpoint.get("model_config")

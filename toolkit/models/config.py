@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from toolkit.cliconfig import check_fields, option
 from toolkit.errors import CrgnavError
 from toolkit.offline.dataset import NODE_DIM
 
@@ -18,7 +19,6 @@ NODE_WIDTH = NODE_DIM + 1
 """Columns of a node's input X before its appearance vector: the 7 detection values
 (``toolkit.offline.dataset.NODE_FEATURES``) and the target indicator."""
 
-VARIANTS: tuple[str, ...] = ("crg-tsr", "baseline", "detection")
 GRAPHS: tuple[str, ...] = ("crg", "distance", "attention", "recurrent")
 PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
 # Switches added after checkpoints were first written: an older checkpoint's config has no
@@ -30,8 +30,8 @@ LEGACY_DEFAULTS: dict[str, Any] = {"goal_head": False, "target_token": False, "a
 class ModelConfig:
     """Architecture of a navigation model (the defaults are the paper's CRG-TSR)."""
 
-    variant: str = "crg-tsr"
-    """"crg-tsr", or "baseline": the paper's vanilla Baseline (detection node features and the
+    variant: str = option("crg-tsr", flag="model")
+    """The model kind (``toolkit.models.registry``): "crg-tsr"; "baseline", the paper's vanilla Baseline (detection node features and the
     globally pooled backbone map, concatenated, one linear + ReLU, straight into the LSTM);
     "detection": a reference that is not in the paper, a 2-layer MLP on the current frame's
     raw detection rows (box, confidence, label, depth, target indicator; no appearance, no
@@ -47,42 +47,42 @@ class ModelConfig:
     region: bool = True
     """Region attention over the image tokens (off: F = flattened graph tokens + the globally
     average-pooled backbone map)."""
-    graph: str = "crg"
+    graph: str = option("crg", choices=GRAPHS)
     """Adjacency construction (Table 6): "crg" learned E1 E2, "distance" fixed Gaussian kernel
     of the detections' (centre x, centre y, depth) distance, "attention" per-frame
     softmax(X Wq (X Wk)^T), "recurrent" E1 E2 evolved by a GRU cell over the window."""
-    seq_len: int = 4
+    seq_len: int = option(4, min=1, max=64)
     """L, frames per window (Table 4); observations carry T' = T + L - 1 frames."""
-    heads: int = 4
+    heads: int = option(4, min=1, max=64)
     """Heads of every multi-head attention (Table 5)."""
-    layers: int = 2
+    layers: int = option(2, min=1, max=16)
     """Layers of each attention module: temporal, spatial, region (Table 5)."""
-    d_model: int = 128
+    d_model: int = option(128, min=4, max=4096)
     """Width of graph nodes, attention modules and image tokens (C_f = C_g)."""
-    dict_dim: int = 10
+    dict_dim: int = option(10, min=1, max=1024)
     """C of the node dictionaries E1, E2 (22 x C)."""
-    gcn_order: int = 1
+    gcn_order: int = option(1, choices=(1, 2))
     """1: the paper's Z = ReLU(A X W); 2: the authors' diffusion GCN ReLU([X, AX, A^2 X] W)."""
-    ffn_dim: int = 256
+    ffn_dim: int = option(256, min=1, max=16384)
     """Hidden width of the region module's feed-forward layer."""
     region_causal: bool = False
     """Causal mask (raster order) in the region self-attention; the paper's "masked" MHA is
     the transformer-decoder block, whose mask means nothing over image tokens, so off."""
-    distance_sigma: float = 0.5
+    distance_sigma: float = option(0.5, above=0.0)
     """Kernel width (normalized box units / metres) of the "distance" graph."""
-    hidden: int = 512
+    hidden: int = option(512, min=1, max=8192)
     """LSTM hidden size."""
-    lstm_layers: int = 2
+    lstm_layers: int = option(2, min=1, max=8)
     """Stacked LSTM layers."""
-    action_embed: int = 16
+    action_embed: int = option(16, min=1, max=1024)
     """Previous-action embedding width (7 rows: 6 actions + 'none' at episode start)."""
-    target_embed: int = 32
+    target_embed: int = option(32, min=1, max=1024)
     """Target-category embedding width (policy and bc_head; a documented deviation)."""
     bc_prior: bool = True
     """The actor's logits are added to the pretraining head's (a residual policy) and the
     actor starts near zero, so A3C starts from the behaviour-cloning policy instead of
     throwing it away; the paper transfers the extractor only (False)."""
-    bc_hidden: int = 256
+    bc_hidden: int = option(256, min=1, max=16384)
     """Hidden width of the pretraining action head (and of the goal head)."""
     goal_head: bool = True
     """An auxiliary head on [F, target embedding] that predicts whether the current state is a
@@ -98,18 +98,18 @@ class ModelConfig:
     target node), concatenated to the region output. Not in the paper, whose F is the region
     output alone: there the target's detection reaches the policy only through the image
     tokens' cross-attention (docs/design.md has the measured effect)."""
-    baseline_dim: int = 512
+    baseline_dim: int = option(512, min=1, max=16384)
     """Representation width of the Baseline."""
-    precision: str = "auto"
+    precision: str = option("auto", choices=PRECISIONS)
     """Matmul precision: "fp32"; "bf16" (CPU/GPU autocast, fp32 weights, softmax, norms,
     attention and LSTM state); "auto" = bf16 on CPUs with AMX-BF16 (about 8x faster matmuls
     there), fp32 everywhere else."""
     # data dimensions, filled from the dataset
-    feature_channels: int = 512
+    feature_channels: int = option(512, cli=False)
     """C of the backbone map (ResNet18 layer4)."""
-    feature_hw: tuple[int, int] = (4, 4)
+    feature_hw: tuple[int, int] = option((4, 4), cli=False)
     """(h, w) of the backbone map: 4 x 4 at 128 px, 7 x 7 at 224 px."""
-    appearance_dim: int = 256
+    appearance_dim: int = option(256, cli=False)
     """Ca, width of the per-category appearance vector."""
 
     # ------------------------------------------------------------------ derived
@@ -154,31 +154,25 @@ class ModelConfig:
         return cls(**base).validate()
 
     def validate(self) -> ModelConfig:
-        """Raise ``CrgnavError`` for impossible combinations; return self."""
+        """Raise ``CrgnavError`` for a field out of range (:func:`~toolkit.cliconfig.check_fields`)
+        or an impossible combination; return self. The kind (``variant``) is checked where the
+        model is built (:func:`toolkit.models.registry.extractor_class`)."""
+        try:
+            check_fields(self)
+        except CrgnavError as exc:
+            raise CrgnavError(f"invalid model config: {exc}") from None
         problems = []
-        if self.variant not in VARIANTS:
-            problems.append(f"variant must be one of {VARIANTS}, got {self.variant!r}")
-        if self.graph not in GRAPHS:
-            problems.append(f"graph must be one of {GRAPHS}, got {self.graph!r}")
         if not self.crg and self.graph != "crg":
             problems.append(f"crg=False (identity adjacency) contradicts graph={self.graph!r}")
-        for name in ("seq_len", "heads", "layers", "d_model", "dict_dim", "ffn_dim", "hidden",
-                     "lstm_layers", "action_embed", "target_embed", "bc_hidden", "baseline_dim",
-                     "feature_channels", "appearance_dim"):
+        for name in ("feature_channels", "appearance_dim"):
             if int(getattr(self, name)) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
-        if int(self.heads) >= 1 and self.d_model % self.heads:
+        if self.d_model % self.heads:
             problems.append(f"d_model ({self.d_model}) must be divisible by heads ({self.heads})")
         if self.d_model % 4:
             problems.append(f"d_model ({self.d_model}) must be divisible by 4 (2-D sine embedding)")
-        if self.precision not in PRECISIONS:
-            problems.append(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.gcn_order not in (1, 2):
-            problems.append(f"gcn_order must be 1 or 2, got {self.gcn_order}")
         if len(self.feature_hw) != 2 or min(self.feature_hw) < 1:
             problems.append(f"feature_hw must be two positive ints, got {self.feature_hw}")
-        if self.distance_sigma <= 0:
-            problems.append(f"distance_sigma must be > 0, got {self.distance_sigma}")
         if problems:
             raise CrgnavError("invalid model config: " + "; ".join(problems))
         return self

@@ -269,10 +269,12 @@ def open_dataset(
     work, the expert and the metrics. ``features``: ``memory`` loads the backbone maps,
     ``file`` reads them from the file on demand (:class:`toolkit.offline.ondisk.FileRows`:
     the same values, for datasets larger than memory), ``auto`` loads them when they take
-    at most ``FEATURES_MEMORY_SHARE`` of physical memory. The default is the environment
-    variable ``CRGNAV_FEATURES`` or ``auto``: one switch for every stage.
+    at most ``FEATURES_MEMORY_SHARE`` of physical memory. Every command's ``--features``
+    passes its choice here; ``auto`` (and None) defers to the environment variable
+    ``CRGNAV_FEATURES`` when it is set.
     """
-    features = features or os.environ.get("CRGNAV_FEATURES", "auto")
+    if features in (None, "auto"):
+        features = os.environ.get("CRGNAV_FEATURES") or "auto"
     for split in splits or ():
         if split not in SPLITS:
             raise CrgnavError(f"unknown split {split!r}; choose from {', '.join(SPLITS)}")

@@ -11,20 +11,34 @@ from __future__ import annotations
 import argparse
 import math
 import textwrap
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args, option
 from toolkit.constants import ROOM_TYPES, ROTATIONS
 from toolkit.errors import CrgnavError
 
 
+@dataclass(frozen=True)
+class PreviewConfig:
+    """Options of ``toolkit preview-scene``."""
+
+    room_type: str = option("", choices=ROOM_TYPES)
+    """the room type"""
+    seed: int = option(0, min=0)
+    """scene seed"""
+    out: str = "preview.png"
+    """output PNG path"""
+    image_size: int = option(224, min=16, max=1024)
+    """egocentric view size (px)"""
+    size_scale: float = option(1.0, above=0.0, max=10.0)
+    """room size multiplier"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--room-type", required=True, help=f"one of: {', '.join(ROOM_TYPES)}")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (>= 0)")
-    parser.add_argument("--out", default="preview.png", help="output PNG path")
-    parser.add_argument("--image-size", type=int, default=224, help="egocentric view size (px)")
-    parser.add_argument("--size-scale", type=float, default=1.0, help="room size multiplier")
+    add_dataclass_arguments(parser, PreviewConfig, required=("room_type",))
 
 
 def choose_views(spec, world_small, free: np.ndarray, k: int = 4) -> list[tuple]:
@@ -157,14 +171,15 @@ def render_preview(spec, image_size: int, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from toolkit.io import check_output_file
     from toolkit.scenes.generator import generate_scene
     from toolkit.scenes.spec import SceneConfig
 
+    args = dataclass_from_args(PreviewConfig, args)
     out = Path(args.out)
     if out.suffix.lower() != ".png":
         raise CrgnavError(f"--out must end in .png, got {out}")
-    if not 16 <= args.image_size <= 1024:
-        raise CrgnavError(f"--image-size must be in [16, 1024], got {args.image_size}")
+    check_output_file(out)  # before the rendering, not after it
     spec = generate_scene(args.room_type, args.seed, SceneConfig(size_scale=args.size_scale))
     try:
         render_preview(spec, args.image_size, out)

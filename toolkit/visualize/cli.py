@@ -7,10 +7,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args, option, save_run_config
 from toolkit.constants import (
     ACTIONS,
     CATEGORIES,
@@ -18,7 +20,6 @@ from toolkit.constants import (
     NUM_MOVEMENT_ACTIONS,
     ROOM_TYPES,
 )
-from toolkit.device import DEVICE_CHOICES_HELP
 from toolkit.errors import CrgnavError
 from toolkit.visualize.attention import fig_adjacency, fig_spatial, fig_temporal
 from toolkit.visualize.curves import fig_curves, parse_curves
@@ -35,26 +36,40 @@ FIGURES: dict[str, str] = {
 }
 
 
+@dataclass(frozen=True)
+class VisualizeConfig:
+    """Options of ``toolkit visualize`` (``OUT/config.toml`` records them)."""
+
+    dataset: str = ""
+    """dataset file (HDF5)"""
+    checkpoint: str = ""
+    """model checkpoint (toolkit pretrain / finetune): attention figures, first agent"""
+    out: str = ""
+    """output folder"""
+    agents: str = "random,expert"
+    """more agents for trajectories.png, comma-separated: 'random', 'expert' or checkpoint
+    files ('' for none)"""
+    curves: tuple[str, ...] = option((), metavar="[LABEL=]DIR")
+    """training runs for curves.png: folders with log.jsonl (or the jsonl files), e.g.
+    'with pretraining=runs/a' 'without=runs/b'"""
+    split: str = "val"
+    """val or test"""
+    episodes: int = option(4, min=1, max=16)
+    """episodes (map panels) in trajectories.png, one room type each"""
+    steps: int = option(8, min=1, max=32)
+    """frames in region_attention.png: the episode's last K steps"""
+    image_size: int = option(224, min=32, max=1024)
+    """render size of those frames"""
+    seed: int = option(0, min=0)
+    """agent seed and episode choice"""
+    dpi: int = option(130, min=40, max=600)
+    """PNG resolution"""
+    device: str = "auto"
+    """where the checkpoints' models run: auto (CUDA when present, else the CPU), cpu, cuda or cuda:N"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, help="dataset file (HDF5)")
-    parser.add_argument("--checkpoint", required=True,
-                        help="model checkpoint (toolkit pretrain / finetune): attention figures, first agent")
-    parser.add_argument("--agents", default="random,expert",
-                        help="more agents for trajectories.png, comma-separated: 'random', 'expert' or "
-                             "checkpoint files (default random,expert; '' for none)")
-    parser.add_argument("--curves", nargs="+", default=None, metavar="[LABEL=]DIR",
-                        help="training runs for curves.png: folders with log.jsonl (or the jsonl files), "
-                             "e.g. \"with pretraining=runs/a\" \"without=runs/b\"")
-    parser.add_argument("--split", default="val", help="val or test (default val)")
-    parser.add_argument("--episodes", type=int, default=4,
-                        help="episodes (map panels) in trajectories.png, one room type each (default 4)")
-    parser.add_argument("--steps", type=int, default=8,
-                        help="frames in region_attention.png: the episode's last K steps (default 8)")
-    parser.add_argument("--image-size", type=int, default=224, help="render size of those frames (default 224)")
-    parser.add_argument("--seed", type=int, default=0, help="agent seed and episode choice (default 0)")
-    parser.add_argument("--dpi", type=int, default=130, help="PNG resolution (default 130)")
-    parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--device", default="auto", help="where the checkpoints' models run: " + DEVICE_CHOICES_HELP)
+    add_dataclass_arguments(parser, VisualizeConfig, required=("dataset", "checkpoint", "out"))
 
 
 def _open(args):
@@ -140,14 +155,11 @@ def run(args: argparse.Namespace) -> int:
     from toolkit.evaluate import play_episodes
     from toolkit.io import write_json
 
-    for name, lo, hi in (("episodes", 1, 16), ("steps", 1, 32), ("image_size", 32, 1024), ("dpi", 40, 600)):
-        v = getattr(args, name)
-        if not lo <= v <= hi:
-            raise CrgnavError(f"--{name.replace('_', '-')} must be in [{lo}, {hi}], got {v}")
+    args = dataclass_from_args(VisualizeConfig, args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CrgnavError(f"--out {out} exists and is not a folder")
-    curves = parse_curves(args.curves)
+    curves = parse_curves(list(args.curves) or None)
     from toolkit.device import resolve_device
 
     device = resolve_device(args.device)
@@ -170,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
         raise CrgnavError(f"cannot create folder {out}: {exc.strerror or exc}") from None
     if not os.access(out, os.W_OK):
         raise CrgnavError(f"folder {out} is not writable")
+    save_run_config(out, args, "toolkit visualize")
 
     rows = choose_episodes(ds, episodes, args.episodes, args.seed)
     chosen = episodes[rows]

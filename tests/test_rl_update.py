@@ -1,105 +1,29 @@
-"""A3C fine-tuning (rl/): GAE and loss by hand, the batched multi-env loss against per-env
-losses, the gradient hand-off, the batched rollout recompute, the flat shared Adam, --init's
-strict mapping, and CLI runs (2 workers, resume, worker failure, Ctrl-C)."""
+"""A3C workers' pieces (rl/rollout.py, rl/update.py, rl/shared_adam.py, the trainer's
+interrupt handling): the batched rollout recompute against stepwise acting, the evaluation
+agent against the training actor, the batched multi-env loss, the gradient hand-off, the
+fast update against the reference, frozen parts, the shared Adam across processes."""
 
 from __future__ import annotations
 
 import copy
-import dataclasses
-import json
-import math
 import os
 import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from rl_reference import RecordingActor, recompute, rollout_loss, single_rollout_loss
 
-from rl.a3c import a3c_loss, batched_a3c_loss, discounted_returns, gae
+from rl.a3c import a3c_loss
 from rl.config import FinetuneConfig
 from rl.rollout import VecActor, policy_rows
 from rl.shared_adam import FlatParameters, SharedAdam
-from rl.train import model_from_pretrain
 from rl.update import LocalModels, update, worker_model
-from toolkit.cli import main
-from toolkit.cliconfig import read_config
-from toolkit.errors import CrgnavError
-from toolkit.logs import scalar_tags
 from toolkit.models import ModelConfig, build_model
-from toolkit.models.checkpoint import load_checkpoint, save_checkpoint
-from toolkit.visualize import curve_series
+from toolkit.testing import SMALL_MODEL
 
-SMALL = dict(hidden=32, d_model=32, ffn_dim=32, bc_hidden=32, precision="fp32")
-REPO = Path(__file__).resolve().parents[1]
-
-
-# ---------------------------------------------------------------------- GAE and loss
-def test_gae_and_returns_by_hand():
-    r = torch.tensor([1.0, 0.0, 2.0])
-    v = torch.tensor([0.5, 0.2, 0.1])
-    # deltas: 1 + .9*.2 - .5 = .68; 0 + .9*.1 - .2 = -.11; 2 + .9*.3 - .1 = 2.17
-    a = gae(r, v, 0.3, gamma=0.9, tau=0.5)
-    assert torch.allclose(a, torch.tensor([0.68 + 0.45 * 0.8665, -0.11 + 0.45 * 2.17, 2.17]))
-    ret = discounted_returns(r, 0.3, gamma=0.9)
-    assert torch.allclose(ret, torch.tensor([2.8387, 2.043, 2.27]))
-    # tau = 1: GAE is the n-step return minus the value
-    assert torch.allclose(gae(r, v, 0.3, gamma=0.9, tau=1.0), ret - v)
-    # terminal: bootstrap 0
-    assert torch.allclose(discounted_returns(r, 0.0, gamma=0.9), torch.tensor([2.62, 1.8, 2.0]))
-
-
-def test_a3c_loss_by_hand():
-    logits = torch.zeros(2, 6, requires_grad=True)  # uniform: log p = -log 6, H = log 6
-    values = torch.tensor([1.0, 2.0], requires_grad=True)
-    actions = torch.tensor([0, 5])
-    rewards = torch.tensor([-0.01, 5.0])
-    terms = a3c_loss(logits, values, actions, rewards, 0.0)  # Done at the end: terminal
-    # R = [-0.01 + .99 * 5, 5] = [4.94, 5]; A = R - V = [3.94, 3.0] (tau = 1)
-    log6 = math.log(6)
-    policy = log6 * (3.94 + 3.0) - 2 * 0.01 * log6
-    value = 0.5 * (3.94**2 + 3.0**2)
-    assert terms.policy.item() == pytest.approx(policy, rel=1e-6)
-    assert terms.value.item() == pytest.approx(value, rel=1e-6)
-    assert terms.total.item() == pytest.approx(policy + 0.5 * value, rel=1e-6)
-    assert terms.entropy.item() == pytest.approx(log6, rel=1e-6)
-    terms.total.backward()
-    # the critic learns only from the value loss (advantages are detached)
-    assert torch.allclose(values.grad, -0.5 * torch.tensor([3.94, 3.0]))
-    # truncated: bootstrap with V_T = 2 -> R = [-0.01 + .99 * (5 + .99 * 2), 5 + .99 * 2]
-    t = a3c_loss(logits.detach(), values.detach(), actions, rewards, 2.0)
-    r1 = 5 + 0.99 * 2
-    assert t.value.item() == pytest.approx(0.5 * ((-0.01 + 0.99 * r1 - 1) ** 2 + (r1 - 2) ** 2), rel=1e-6)
-
-
-def test_batched_loss_equals_sum_of_per_rollout_losses():
-    g = torch.Generator().manual_seed(0)
-    lengths, t = [5, 1, 3, 5], 5
-    mask = torch.arange(t)[None] < torch.tensor(lengths)[:, None]
-    logits = torch.randn(4, t, 6, generator=g, requires_grad=True)
-    values = torch.randn(4, t, generator=g, requires_grad=True)
-    actions = torch.randint(0, 6, (4, t), generator=g)
-    rewards = torch.randn(4, t, generator=g)
-    bootstrap = torch.tensor([0.0, 1.5, -0.3, 0.0])
-    # padding holds garbage: it must not matter
-    batched = batched_a3c_loss(logits, values, actions, rewards.masked_fill(~mask, 99.0), mask, bootstrap,
-                               gamma=0.9, tau=0.7)
-    batched.total.backward()
-    grads = (logits.grad.clone(), values.grad.clone())
-    logits.grad = values.grad = None
-    terms = [a3c_loss(logits[i, :n], values[i, :n], actions[i, :n], rewards[i, :n], bootstrap[i], gamma=0.9,
-                      tau=0.7) for i, n in enumerate(lengths)]
-    total = sum(x.total for x in terms)
-    total.backward()
-    assert batched.total.item() == pytest.approx(total.item(), rel=1e-6)
-    assert batched.policy.item() == pytest.approx(sum(x.policy.item() for x in terms), rel=1e-6)
-    assert batched.value.item() == pytest.approx(sum(x.value.item() for x in terms), rel=1e-6)
-    assert torch.allclose(grads[0], logits.grad, atol=1e-6) and torch.allclose(grads[1], values.grad, atol=1e-6)
-    assert (grads[0][~mask] == 0).all() and (grads[1][~mask] == 0).all()
+SMALL = {k: v for k, v in SMALL_MODEL.items() if k not in ("heads", "layers", "seq_len", "baseline_dim")}
 
 
 # ---------------------------------------------------------------------- workers' pieces
@@ -160,8 +84,8 @@ def test_evaluation_agent_acts_like_the_training_actor(ds, monkeypatch):
     """The A3C agent that `toolkit evaluate` scores sees what the training actor saw: on the
     actor's own episode (same states, previous actions, LSTM state) its logits match step by
     step, so it would take the same actions."""
-    import rl.agent as agent_mod
-    from rl.agent import A3CAgent
+    import toolkit.agents as agent_mod
+    from toolkit.agents import A3CAgent
     from toolkit.env import OfflineNavEnv
 
     cfg = ModelConfig.for_dataset(ds, **SMALL)
@@ -349,171 +273,6 @@ def test_frozen_extractor_and_value_warmup_train_only_their_part(ds, value_only)
         assert torch.equal(v, after[k]) != trained, k
 
 
-def test_model_switches_are_the_pretraining_ones():
-    """--no-crg & co. are spelled and stored as in toolkit pretrain; only those given override
-    the --init checkpoint's architecture."""
-    import argparse
-    import dataclasses
-
-    from pretrain.train import PretrainConfig
-    from rl.train import add_arguments, config_from_args
-
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
-    cfg = config_from_args(parser.parse_args(["--dataset", "x", "--no-crg", "--no-region"]))
-    assert cfg.architecture() == {"crg": False, "region": False}
-    assert FinetuneConfig(dataset="x").architecture() == {}
-    switches = {"crg", "temporal", "spatial", "region"}
-    assert switches <= {f.name for f in dataclasses.fields(PretrainConfig)}
-    assert switches <= {f.name for f in dataclasses.fields(FinetuneConfig)}
-
-
-def test_freeze_needs_init():
-    with pytest.raises(CrgnavError, match="--freeze-extractor"):
-        FinetuneConfig(dataset="x", freeze_extractor=True).validate()
-
-
-# ---------------------------------------------------------------------- --init
-@pytest.fixture(scope="module")
-def pretrained(ds, tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("pre") / "pretrain.pt"
-    save_checkpoint(path, "pretrain", build_model(ModelConfig.for_dataset(ds, seq_len=2), seed=5), ds)
-    return path
-
-
-def test_init_loads_extractor_strictly(ds, pretrained):
-    model = model_from_pretrain(str(pretrained), ds, {}, seed=0)
-    state = load_checkpoint(pretrained)["model_state"]
-    assert model.config.seq_len == 2  # the architecture is the checkpoint's
-    for name, value in model.state_dict().items():
-        if name.startswith(("extractor.", "bc_head.", "goal_head.")):
-            assert torch.equal(value, state[name]), name
-    assert any(k.startswith("goal_head.") for k in state)  # the goal head comes along
-    assert not torch.equal(model.policy_net.actor.weight, state["policy_net.actor.weight"])
-
-
-def test_init_mismatch_is_one_line(ds, pretrained, tmp_path, capsys, synthetic_dataset):
-    ckpt = load_checkpoint(pretrained)
-    key = next(k for k in ckpt["model_state"] if k.startswith("extractor."))
-    del ckpt["model_state"][key]
-    bad = tmp_path / "bad.pt"
-    torch.save(ckpt, bad)
-    with pytest.raises(CrgnavError, match="extractor does not fit"):
-        model_from_pretrain(str(bad), ds, {}, seed=0)
-    for init, extra in ((bad, []), (pretrained, ["--model", "baseline"]), (pretrained, ["--seq-len", "4"])):
-        rc = main(["finetune", "--dataset", str(synthetic_dataset), "--init", str(init), "--out",
-                   str(tmp_path / "run"), *extra])
-        err = capsys.readouterr().err.strip().splitlines()
-        assert rc == 2 and len(err) == 1 and err[0].startswith("toolkit finetune: error: --init"), err
-    assert not (tmp_path / "run" / "last.pt").exists()
-
-
-# ---------------------------------------------------------------------- CLI runs
-def _finetune(args, env=None, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "toolkit", "finetune", *map(str, args)], cwd=REPO,
-                          capture_output=True, text=True, env={**os.environ, **(env or {})}, timeout=120, **kw)
-
-
-def _rows(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-
-
-@pytest.mark.slow
-def test_two_workers_then_resume_then_evaluate(synthetic_dataset, pretrained, tmp_path, capsys):
-    out = tmp_path / "run"
-    common = ["--dataset", synthetic_dataset, "--init", pretrained, "--out", out, "--workers", 2,
-              "--eval-every", 4, "--eval-episodes", 6, "--log-every", 2, "--num-steps", 8]
-    p = _finetune([*common, "--episodes", 8])
-    assert p.returncode == 0, p.stderr
-    assert {f.name for f in out.iterdir()} >= {"best.pt", "last.pt", "log.jsonl"}
-    last = load_checkpoint(out / "last.pt", kind="finetune")
-    assert 8 <= last["episodes"] <= 9 and last["steps"] > 0 and last["updates"] > 0
-    assert last["finetune_config"]["workers"] == 2 and last["model_config"]["seq_len"] == 2
-    saved = FinetuneConfig(**read_config(out / "config.toml", FinetuneConfig))  # what --config reads
-    assert dataclasses.asdict(saved) == last["finetune_config"]
-    rows = _rows(out)
-    val = [r for r in rows if r["kind"] == "val"]
-    # the initial validation, and at least one more (validation never blocks the workers, so a
-    # fast run may cross several --eval-every marks between two looks of the main process)
-    assert val[0]["episodes"] == 0 and val[0]["init"] and len(val) >= 2 and val[-1]["episodes"] >= 8
-    train = [r for r in rows if r["kind"] == "train"]
-    assert train and {"reward", "success", "length", "loss", "entropy", "sr_avg"} <= set(train[-1])
-    assert {s[1] for s in curve_series(rows)["Success rate"]} == {"sr_avg", "sr"}  # what --curves reads
-    assert "train/loss" in scalar_tags(train[-1], "train") and "val/sr" in scalar_tags(val[-1], "val")
-    # best.pt is the best validation's snapshot: its SR is the highest logged, and it was saved
-    # at the last validation that improved on every earlier one
-    best = load_checkpoint(out / "best.pt", kind="finetune")
-    scored = [r for r in val if "best" in r]
-    assert best["val"]["sr"] == best["best_val_sr"] == max(r["sr"] or 0.0 for r in scored)
-    assert best["episodes"] == [r for r in scored if r["best"]][-1]["episodes"]
-
-    # the same command again refuses to overwrite the run (fails before spawning: in-process)
-    capsys.readouterr()
-    assert main(["finetune", *map(str, common), "--episodes", "8"]) == 2
-    assert "--resume" in capsys.readouterr().err
-
-    # --resume continues the counters, the optimizer and the log
-    p = _finetune([*common, "--episodes", 14, "--resume"])
-    assert p.returncode == 0, p.stderr
-    resumed = load_checkpoint(out / "last.pt", kind="finetune")
-    assert resumed["episodes"] >= 14 and resumed["steps"] > last["steps"]
-    assert resumed["updates"] > last["updates"]
-    steps = [s["step"] for s in resumed["optimizer_state"]["state"].values()]
-    assert max(steps) > max(s["step"] for s in last["optimizer_state"]["state"].values())
-    rows2 = _rows(out)
-    assert len(rows2) > len(rows) and not any(r.get("init") for r in rows2[len(rows):])
-
-    # the checkpoint is a `toolkit evaluate` agent
-    capsys.readouterr()
-    assert main(["evaluate", "--dataset", str(synthetic_dataset), "--split", "test", "--agent",
-                 str(out / "best.pt"), "--runs", "1"]) == 0
-    assert "SR" in capsys.readouterr().out
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("how", ["raise", "exit"])
-def test_worker_failure_is_reported_and_checkpoint_kept(synthetic_dataset, tmp_path, how):
-    out = tmp_path / "run"
-    spec = "1:2" if how == "raise" else "1:2:exit"
-    p = _finetune(["--dataset", synthetic_dataset, "--out", out, "--workers", 2, "--episodes", 1000,
-                   "--eval-every", 1000, "--eval-episodes", 4, "--num-steps", 4],
-                  env={"CRGNAV_RL_FAIL": spec})
-    assert p.returncode == 1
-    lines = [line for line in p.stderr.splitlines() if line.startswith("toolkit finetune: error")]
-    assert len(lines) == 1 and "worker 1 died: " in lines[0], p.stderr
-    if how == "raise":
-        assert "RuntimeError: injected failure" in lines[0]
-        assert (out / "worker-1.traceback.txt").exists()
-    else:
-        assert "exit status 3" in lines[0]
-    last = load_checkpoint(out / "last.pt", kind="finetune")  # the step-0 checkpoint, intact
-    assert last["episodes"] == 0
-    assert not [f for f in out.iterdir() if f.name.startswith(".")]  # no temporary files left
-
-
-@pytest.mark.slow
-def test_ctrl_c_saves_and_exits_130(synthetic_dataset, tmp_path):
-    out = tmp_path / "run"
-    args = ["--dataset", synthetic_dataset, "--out", out, "--workers", 1, "--episodes", 100000,
-            "--eval-every", 100000, "--eval-episodes", 4, "--log-every", 1]
-    proc = subprocess.Popen([sys.executable, "-m", "toolkit", "finetune", *map(str, args)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        if (out / "log.jsonl").exists() and any(r["kind"] == "train" for r in _rows(out)):
-            break
-        time.sleep(0.2)
-    else:  # no training row in time: a Ctrl-C now would not test saving a trained model
-        proc.kill()
-        pytest.fail(f"no train row in log.jsonl within 90 s: {proc.communicate()[1][-2000:]}")
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "interrupted; saved" in err
-    last = load_checkpoint(out / "last.pt", kind="finetune")
-    assert last["episodes"] >= 1
-
-
 def _step_once(optimizer) -> None:
     optimizer.flat.grad = torch.ones_like(optimizer.flat)
     optimizer.step()
@@ -557,29 +316,6 @@ def test_shared_adam_steps_are_serialized_across_processes():
     child.join(timeout=60)
     assert child.exitcode == 0
     assert not torch.equal(optimizer.flat.detach(), before) and optimizer.num_updates() == 1
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_a3c_learns_in_one_turn_rooms(tmp_path, monkeypatch, precision):
-    """From scratch, 8,000 steps of one seeded worker on rooms where a turn or two faces the
-    target: the training success rate (moving average over 100 episodes) rises from a random
-    policy's ~10 % to 20 % and more. Each numeric path is forced, so the outcome is the same
-    on a CPU with AMX-BF16 (``auto`` = bf16) and without it (``auto`` = fp32): both paths
-    ended at 27-45 % over seeds 0-2 when the thresholds were set (AMD EPYC, no AMX)."""
-    from rl.train import finetune
-    from toolkit.testing import ONE_TURN_SCENES, write_synthetic_dataset
-
-    dataset = write_synthetic_dataset(tmp_path / "one_turn.h5", episodes_per_scene=40, scenes=ONE_TURN_SCENES)
-    small_policy = {"hidden": 64, "lstm_layers": 1, "precision": precision}
-    architecture = FinetuneConfig.architecture
-    monkeypatch.setattr(FinetuneConfig, "architecture", lambda self: {**architecture(self), **small_policy})
-    out = tmp_path / "learn"
-    cfg = FinetuneConfig(dataset=str(dataset), out=str(out), model="detection", workers=1, lr=3e-3, steps=8000,
-                         eval_every=100, seed=0, precision=precision, act_precision=precision)
-    assert finetune(cfg) == 0
-    train = [r["sr_avg"] for r in _rows(out) if r["kind"] == "train"]
-    assert train[0] <= 0.15 and train[-1] >= 0.2 and train[-1] >= train[0] + 0.1, train
 
 
 def test_ctrl_c_waits_for_a_queue_read_to_finish():

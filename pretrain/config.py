@@ -1,0 +1,100 @@
+"""The pretraining config: :class:`PretrainConfig`, every ``toolkit pretrain`` flag in one
+frozen dataclass (field docstrings are the ``--help`` texts; ``asdict`` goes into every
+checkpoint). The model's flags are :class:`~toolkit.models.config.ModelConfig`'s own fields,
+copied in by :func:`~toolkit.cliconfig.options_of`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from toolkit.acting import ACTING_MODES
+from toolkit.cliconfig import check_fields, option, options_of, source_values
+from toolkit.errors import CrgnavError
+from toolkit.limits import check_workers
+from toolkit.models.config import ModelConfig
+from toolkit.models.registry import MODEL_KINDS
+from toolkit.offline.dataset import FEATURES_MODES
+
+TRAJECTORY_KINDS = ("expert", "random")  # pretrain.trajectories.TRAJECTORY_KINDS, without its numpy import
+LOSSES = ("optimal-set", "expert")
+
+
+@dataclass(frozen=True)
+@options_of(ModelConfig, choices={"variant": MODEL_KINDS})
+class PretrainConfig:
+    """Options of ``toolkit pretrain``, then every model field (``--model``, ``--seq-len``,
+    ``--no-crg``, ...: :class:`~toolkit.models.config.ModelConfig`)."""
+
+    dataset: str = ""
+    """dataset file (HDF5) with train and val scenes"""
+    out: str = "runs/pretrain"
+    """output folder: log.jsonl, last.pt, best.pt, results.json"""
+    trajectories: str = option("expert", choices=TRAJECTORY_KINDS)
+    """training trajectories: expert paths, or random walks labelled by the expert"""
+    episodes: int = option(12000, min=1, max=10_000_000)
+    """training trajectories (episodes) drawn from the train scenes"""
+    val_episodes: int = option(200, min=1, max=1_000_000)
+    """validation trajectories (expert) drawn from the val scenes"""
+    epochs: int = option(3, min=1, max=10_000)
+    """passes over the expert samples (round 0)"""
+    loss: str = option("optimal-set", choices=LOSSES)
+    """action loss: optimal-set (-log of the probability of all optimal actions) or expert
+    (cross-entropy on the expert's lowest-index optimal action)"""
+    goal_weight: float = option(0.5, min=0.0)
+    """weight of the goal head's binary cross-entropy (with --goal-head)"""
+    dagger: int = option(3, min=0, max=1000)
+    """DAgger rounds after the expert round: roll out the policy, label with the expert, retrain"""
+    dagger_episodes: int = option(4000, min=1, max=10_000_000)
+    """train episodes rolled out per DAgger round"""
+    dagger_epochs: int = option(1, min=1, max=10_000)
+    """passes over the aggregated samples per DAgger round"""
+    dagger_beta: float = option(0.5, min=0.0, max=1.0)
+    """expert share of the actions in DAgger round r: beta ** r"""
+    acting: str = option("sample", choices=ACTING_MODES)
+    """how the policy acts in DAgger rollouts and in the validation SR"""
+    val_sr: bool = True
+    """score the val split's fixed episodes after every epoch and keep best.pt by val SR
+    (--no-val-sr: by val action accuracy)"""
+    batch_size: int = option(64, min=1, max=1_000_000)
+    """samples per optimizer step"""
+    lr: float = option(3e-4, above=0.0, max=10.0)
+    """peak Adam learning rate (warm-up, then cosine decay to 5%)"""
+    weight_decay: float = option(0.0, min=0.0)
+    """decoupled weight decay (AdamW); 0 is plain Adam"""
+    grad_clip: float = option(1.0, min=0.0)
+    """clip the gradient norm to this (0: off)"""
+    seed: int = option(0, min=0)
+    """seed of trajectories, shuffling and initial weights"""
+    resume: bool = False
+    """continue the run in --out from last.pt"""
+    force: bool = False
+    """start afresh even if --out holds a run (overwrites it)"""
+    threads: int = option(0, min=0)
+    """torch CPU threads (0: torch's default)"""
+    device: str = "auto"
+    """where the model trains: auto (CUDA when present, else the CPU), cpu, cuda or cuda:N;
+    under torchrun, cuda means one GPU per rank (cuda:LOCAL_RANK)"""
+    features: str = option("auto", choices=FEATURES_MODES)
+    """where the backbone maps are read from: memory, file (on demand, for datasets larger
+    than memory) or auto (memory when they fit); also the environment variable CRGNAV_FEATURES"""
+    progress: bool = True
+    """progress bars"""
+
+    # fields that do not change the result beyond float rounding: a resumed run may differ in them
+    RUNTIME_FIELDS = ("dataset", "out", "resume", "force", "threads", "device", "features", "progress")
+
+    def validate(self) -> PretrainConfig:
+        check_fields(self)
+        if self.resume and self.force:
+            raise CrgnavError("--resume and --force contradict each other")
+        if self.threads:
+            check_workers(self.threads, "--threads")  # 0 is torch's default
+        return self
+
+    def model_overrides(self) -> dict[str, Any]:
+        """The ModelConfig fields these options set (data dimensions come from the dataset)."""
+        return source_values(self)
+
+

@@ -1,0 +1,128 @@
+"""A training run's output folder, the one lifecycle of ``toolkit pretrain`` and ``finetune``.
+
+    OUT/
+      config.toml     the resolved config (``--config OUT/config.toml`` repeats the run)
+      log.jsonl       one JSON row per epoch / log interval / validation
+      tb/             TensorBoard scalars of the same rows (when tensorboard is installed)
+      last.pt         the latest checkpoint (what ``--resume`` continues)
+      best.pt         the checkpoint with the best value of the run's selection metric
+      results.json    written at the end
+
+:class:`RunFolder` holds that policy once: :meth:`RunFolder.claim` takes ``OUT.lock`` (one
+writer per folder; under torchrun rank 0 holds it) and refuses a folder that holds a run
+unless ``--resume`` (continue it) or ``--force`` (start afresh over it); a failed first run
+leaves no empty folder. Every write is atomic or an append of whole lines.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from toolkit.errors import CrgnavError
+from toolkit.io import append_jsonl, atomic_path, ensure_writable_dir, write_json
+from toolkit.logs import tensorboard_writer, write_scalars
+
+
+class RunFolder:
+    """``out`` as the folder of one run of ``command``, selecting ``best.pt`` by ``metric``
+    (higher is better; a None or NaN value never counts as an improvement).
+
+    ``main``: this process writes (rank 0); other ranks read the folder only, except their
+    own ``log.rank{R}.jsonl`` when ``rank`` is given.
+    """
+
+    def __init__(self, out: str | Path, command: str, metric: str, *, resume: bool = False,
+                 force: bool = False, main: bool = True, rank: int | None = None) -> None:
+        if resume and force:
+            raise CrgnavError("--resume and --force contradict each other")
+        self.out = Path(out)
+        self.command = command
+        self.metric = metric
+        self.resume, self.force, self.main = resume, force, main
+        self.last, self.best_path = self.out / "last.pt", self.out / "best.pt"
+        self.results_path = self.out / "results.json"
+        self.log_path = self.out / ("log.jsonl" if not rank else f"log.rank{rank}.jsonl")
+        self.best: dict | None = None  # the row best.pt was saved at
+        self._tb = None
+
+    # -------------------------------------------------------------- lifecycle
+    @contextlib.contextmanager
+    def claim(self) -> Iterator[RunFolder]:
+        """Hold the folder for the body (rank 0 locks it): check the resume/force policy,
+        create it, and remove it again if the body fails on a folder that did not exist."""
+        from toolkit.locking import claimed_folder
+
+        with claimed_folder(self.out) if self.main else contextlib.nullcontext():
+            self.check_policy()
+            if self.main:
+                ensure_writable_dir(self.log_path)
+            try:
+                yield self
+            finally:
+                self.close()
+
+    def check_policy(self) -> None:
+        """A folder holding a run needs ``--resume`` or ``--force``; ``--resume`` needs one."""
+        if self.resume and not self.last.exists():
+            raise CrgnavError(f"--resume: {self.last} not found")
+        if not self.resume and not self.force and self.last.exists():
+            raise CrgnavError(f"{self.out} already holds a run (last.pt): use --resume to continue it, "
+                              f"--force to start afresh over it, or another --out")
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+
+    # -------------------------------------------------------------- writing
+    def write_config(self, cfg: Any) -> None:
+        """``OUT/config.toml`` (rank 0)."""
+        from toolkit.cliconfig import save_run_config
+
+        if self.main:
+            save_run_config(self.out, cfg, f"toolkit {self.command}")
+
+    @property
+    def tensorboard(self):
+        """The SummaryWriter on ``OUT/tb`` (rank 0, tensorboard installed), else None."""
+        if self._tb is None and self.main:
+            self._tb = tensorboard_writer(self.out)
+        return self._tb
+
+    def log(self, row: dict, step: int | None = None, prefix: str | None = None) -> None:
+        """Append ``row`` to the log and, at ``step``, its scalars to TensorBoard
+        (:func:`toolkit.logs.write_scalars`: ``prefix``/key or the row's own train_/val_ keys)."""
+        if not self.main and self.log_path.name == "log.jsonl":
+            return
+        append_jsonl(self.log_path, row)
+        if step is not None and self.tensorboard is not None:
+            write_scalars(self.tensorboard, row, step, prefix)
+            self.tensorboard.flush()
+
+    def rewrite_log(self, rows: list[dict]) -> None:
+        """Make the log exactly ``rows`` (a resumed run drops the rows of a lost epoch)."""
+        import json
+
+        if self.main:
+            with atomic_path(self.log_path) as tmp:
+                tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    def improves(self, row: dict) -> bool:
+        """Whether ``row``'s metric beats the best so far (and if so, it becomes the best)."""
+        value = row.get(self.metric)
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            return self.best is None
+        best = None if self.best is None else self.best.get(self.metric)
+        better = self.best is None or best is None or value > best
+        if better:
+            self.best = row
+        return better
+
+    def write_results(self, results: dict) -> None:
+        """``OUT/results.json`` (rank 0), atomically."""
+        if self.main:
+            write_json(self.results_path, results)
