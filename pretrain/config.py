@@ -52,11 +52,17 @@ class PretrainConfig:
     """passes over the aggregated samples per DAgger round"""
     dagger_beta: float = option(0.5, min=0.0, max=1.0)
     """expert share of the actions in DAgger round r: beta ** r"""
+    dagger_replay: float | None = option(None, min=0.0, max=1000.0)
+    """a DAgger round trains on its new samples and this many times as many earlier samples
+    (expert and earlier rounds), drawn anew each round; unset: on the whole aggregate"""
     acting: str = option("sample", choices=ACTING_MODES)
     """how the policy acts in DAgger rollouts and in the validation SR"""
     val_sr: bool = True
     """score the val split's fixed episodes after every epoch and keep best.pt by val SR
     (--no-val-sr: by val action accuracy)"""
+    val_sr_episodes: int | None = option(None, min=1)
+    """score this many of the val episodes (spread over the rooms) after every epoch; unset:
+    all. best.pt is then scored on all of them once, at the end"""
     batch_size: int = option(64, min=1, max=1_000_000)
     """samples per optimizer step"""
     lr: float = option(3e-4, above=0.0, max=10.0)

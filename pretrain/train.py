@@ -74,6 +74,21 @@ def load_pretrain_dataset(path: str, features: str = "auto"):
     return dataset
 
 
+def round_samples(aggregate, earlier: int, rnd: int, cfg: PretrainConfig):
+    """The samples round ``rnd`` trains on: the whole ``aggregate``, or (``dagger_replay``) its
+    samples after the first ``earlier`` (the round's new ones) and ``dagger_replay`` times as
+    many of the earlier ones, drawn without replacement from seed (seed, 4, round)."""
+    if rnd == 0 or cfg.dagger_replay is None:
+        return aggregate
+    from pretrain.trajectories import Samples
+
+    new = len(aggregate) - earlier
+    count = min(earlier, int(round(cfg.dagger_replay * new)))
+    old = np.sort(np.random.default_rng([cfg.seed, 4, rnd]).choice(earlier, size=count, replace=False))
+    rows = np.concatenate([old, np.arange(earlier, len(aggregate))])
+    return Samples(*(a[rows] for a in (aggregate.windows, aggregate.targets, aggregate.labels, aggregate.episode)))
+
+
 def round_plan(cfg: PretrainConfig) -> list[int]:
     """The round of every epoch: round 0 (expert samples) for ``epochs``, then
     ``dagger_epochs`` for each DAgger round."""
@@ -128,6 +143,7 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
     from toolkit.models import ModelConfig, build_model
     from toolkit.models.checkpoint import check_model_checkpoint, save_checkpoint
 
+    t_start = time.perf_counter()  # loading and sample generation count as training time
     device, say = ctx.device, ctx.print
     run.write_config(cfg)  # OUT/config.toml: --config it to repeat the run
     if cfg.threads:
@@ -164,6 +180,7 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
     start_epoch = 0
     dagger_state: dict | None = None  # the aggregated DAgger samples (rounds 1..collected)
     collected = 0
+    round_sizes: list[int] = []  # samples each collected DAgger round added
     scheduler_state = None
     if ckpt is not None:
         model.load_state_dict(ckpt["model_state"])
@@ -177,9 +194,12 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
         start_epoch = int(ckpt["epoch"])
         dagger_state = ckpt.get("dagger_samples")
         collected = int(ckpt.get("dagger_rounds_collected", 0))
+        round_sizes = [int(n) for n in ckpt.get("dagger_round_sizes", ())]
         say(f"resuming {run.last} after epoch {start_epoch}")
     run.rewrite_log(history)  # the log matches the checkpoint (drops rows of a lost epoch)
     model.train()
+    # wall seconds of the run so far (the rows' "elapsed", across resumes): time-to-SR curves
+    elapsed_before = float(history[-1].get("elapsed", 0.0)) if history else 0.0
 
     def save(path: Path, epoch: int, metrics: dict) -> None:
         save_checkpoint(path, "pretrain", model, dataset, epoch=epoch, metrics=metrics,
@@ -187,10 +207,15 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
                         torch_rng_state=torch.get_rng_state(), history=history, best=run.best,
                         samples_digest=digest, pretrain_config=asdict(cfg),
                         dagger_samples=dagger_state, dagger_rounds_collected=collected,
+                        dagger_round_sizes=round_sizes,
                         scaler_state=scaler.state_dict())
 
     # TRAINING LOOP: epochs grouped in rounds; each round has its own samples and schedule
-    train = expert if dagger_state is None else concat_samples(expert, samples_from_state(dagger_state))
+    aggregate = expert if dagger_state is None else concat_samples(expert, samples_from_state(dagger_state))
+    if start_epoch < len(plan) and 0 < plan[start_epoch] <= collected:  # resumed inside a DAgger round
+        train = round_samples(aggregate, len(aggregate) - round_sizes[-1], plan[start_epoch], cfg)
+    else:
+        train = aggregate
     scheduler = None
     for epoch in range(start_epoch, len(plan)):
         rnd = plan[epoch]
@@ -201,15 +226,17 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
             if ctx.is_main:  # one rollout, the same samples on every rank
                 new = dagger_samples(model, dataset, cfg.dagger_episodes, seq_len,
                                      beta_for_round(rnd, cfg.dagger_beta), [cfg.seed, 3, rnd], cfg.acting,
-                                     episode_offset=int(train.episode.max()) + 1)
+                                     episode_offset=int(aggregate.episode.max()) + 1)
             new = broadcast(ctx, new)
-            train = concat_samples(train, new)
+            aggregate = concat_samples(aggregate, new)
             collected = rnd
             dagger_state = samples_state(concat_samples(samples_from_state(dagger_state), new)
                                          if dagger_state is not None else new)
+            round_sizes.append(len(new))
+            train = round_samples(aggregate, len(aggregate) - len(new), rnd, cfg)
             say(f"DAgger round {rnd}: {len(new)} states from {cfg.dagger_episodes} rollouts "
                 f"(beta {beta_for_round(rnd, cfg.dagger_beta):.3f}) in {time.perf_counter() - t_roll:.1f}s; "
-                f"{len(train)} samples in all", flush=True)
+                f"{len(aggregate)} samples in all, {len(train)} trained on", flush=True)
         steps_per_epoch = math.ceil(len(train) / cfg.batch_size)
         if scheduler is None or first_of_round:  # a round's warm-up + cosine schedule
             round_steps = steps_per_epoch * plan.count(rnd)
@@ -264,9 +291,10 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
                    "val_accuracy": round(metrics.pop("accuracy"), 5)}
             row.update({f"val_{k}": (None if v is None else round(v, 5)) for k, v in metrics.items()})
             if cfg.val_sr:
-                sr = validation_sr(model, dataset, cfg.acting, cfg.seed)
+                sr = validation_sr(model, dataset, cfg.acting, cfg.seed, cfg.val_sr_episodes)
                 row.update(val_sr=round(sr["sr"], 5), val_spl=round(sr["spl"], 5))
-            row.update(lr=optimizer.param_groups[0]["lr"], seconds=round(time.perf_counter() - t_epoch, 2))
+            row.update(lr=optimizer.param_groups[0]["lr"], seconds=round(time.perf_counter() - t_epoch, 2),
+                       elapsed=round(elapsed_before + time.perf_counter() - t_start, 1))
             if ctx.distributed:
                 row.update(rank=ctx.rank, world_size=ctx.world_size)  # who wrote the row, of how many
         row = broadcast(ctx, row)
@@ -283,12 +311,21 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
         if stop_after is not None and epoch + 1 >= stop_after and epoch + 1 < len(plan):
             return {"interrupted_after": epoch + 1, "history": history}
 
+    best_full = None
+    if cfg.val_sr and cfg.val_sr_episodes is not None and ctx.is_main:  # best.pt on every val episode
+        from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint
+
+        chosen = model_from_checkpoint(load_checkpoint(run.best_path), dataset).to(device)
+        best_full = validation_sr(chosen, dataset, cfg.acting, cfg.seed)
+        say(f"best.pt (epoch {run.best['epoch']}) on all {best_full['episodes']} val episodes: "
+            f"SR {best_full['sr']:.3f}", flush=True)
     results = {
         "final": history[-1],
         "best": run.best,
+        "best_val_all": best_full,
         "selected_by": run.metric,
         "history": history,
-        "train_samples": len(train),
+        "train_samples": len(aggregate),
         "expert_samples": len(expert),
         "val_samples": len(val),
         "chance_accuracy": float(np.bincount(val.labels, minlength=6).max() / len(val)),

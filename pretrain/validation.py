@@ -65,11 +65,15 @@ def validate(model, dataset, samples, batch_size: int, loss_kind: str = "expert"
     return out
 
 
-def validation_sr(model, dataset, acting: str, seed: int) -> dict:
-    """SR and SPL of the behaviour-cloning agent on every fixed val episode."""
+def validation_sr(model, dataset, acting: str, seed: int, episodes: int | None = None) -> dict:
+    """SR and SPL of the behaviour-cloning agent on the val split's fixed episodes: all of
+    them, or ``episodes`` of them spread over the rooms (:func:`toolkit.evaluate.split_episodes`)."""
     from toolkit.agents import BCAgent
-    from toolkit.evaluate import evaluate_agent
+    from toolkit.evaluate import play_episodes, split_episodes
+    from toolkit.metrics import summarize
 
+    rows = split_episodes(dataset, "val", episodes)
     with evaluation_mode(model):
-        result = evaluate_agent(dataset, "val", BCAgent(model, dataset), runs=1, seed=seed, acting=acting)
-    return {"sr": result["overall"]["sr"], "spl": result["overall"]["spl"]}
+        agent = BCAgent(model, dataset, acting=acting)
+        overall = summarize(play_episodes(dataset, "val", agent, seed, rows))["overall"]
+    return {"sr": overall["sr"], "spl": overall["spl"], "episodes": len(rows)}

@@ -196,6 +196,8 @@ class Trainer:
         self.cfg = cfg
         self.ctx = ctx
         self.run = run
+        self.started = time.perf_counter()
+        self.elapsed_before = 0.0  # wall seconds of the run before this process (a resume)
         if not cfg.dataset:
             raise CrgnavError("--dataset is required")
         self.devices = worker_devices(cfg.device, cfg.workers, ctx.local_rank if ctx is not None else None)
@@ -216,6 +218,7 @@ class Trainer:
             if ckpt.get("best_val_sr") is not None:
                 run.best = {"sr": ckpt["best_val_sr"]}
             self.init_val = ckpt.get("init_val")
+            self.elapsed_before = float(ckpt.get("elapsed", 0.0))
             optimizer_state = ckpt.get("optimizer_state")
         elif cfg.init:
             model = model_from_pretrain(cfg.init, ds, cfg.model_overrides(), cfg.seed)
@@ -233,6 +236,10 @@ class Trainer:
         self.eval_model = build_model(self.model_config)  # snapshots to save (the model's own config)
         device = torch.device(self.devices[0])  # validation runs where the first worker does
         self.val_model = worker_model(self.model_config, device_precision(cfg.act_precision, device), device)
+
+    def elapsed(self) -> float:
+        """Wall seconds of the run, across resumes (loading included): time-to-SR curves."""
+        return round(self.elapsed_before + time.perf_counter() - self.started, 1)
 
     @property
     def best_sr(self) -> float | None:
@@ -252,7 +259,8 @@ class Trainer:
         overall = {k: res["overall"][k] for k in ("sr", "spl", "sr_l5", "spl_l5")}
         overall["sr"] = overall["sr"] or 0.0
         improved = self.run.improves(overall)
-        row = {"kind": "val", **self.counters, "time": round(time.time(), 1), **overall, "best": improved}
+        row = {"kind": "val", **self.counters, "time": round(time.time(), 1), "elapsed": self.elapsed(),
+               **overall, "best": improved}
         self.save(self.run.last, overall)
         if improved:
             self.save(self.run.best_path, overall)
@@ -264,7 +272,8 @@ class Trainer:
 
         save_checkpoint(path, "finetune", self.eval_model, self.dataset, **self.counters,
                         optimizer_state=self.optimizer.state_dict(), val=val, best_val_sr=self.best_sr,
-                        init_val=self.init_val, finetune_config=dataclasses.asdict(self.cfg))
+                        init_val=self.init_val, finetune_config=dataclasses.asdict(self.cfg),
+                        elapsed=self.elapsed())
 
     def save_last(self) -> None:
         self.eval_model.load_state_dict(self.shared.state_dict())

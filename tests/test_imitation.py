@@ -142,18 +142,24 @@ def test_beta_decays():
 
 
 @pytest.mark.slow
-def test_dagger_run_and_resume(synthetic_dataset, tmp_path):
-    cfg = tiny(synthetic_dataset, tmp_path / "whole", dagger=2)
+@pytest.mark.parametrize("replay", [None, 0.5])
+def test_dagger_run_and_resume(synthetic_dataset, tmp_path, replay):
+    cfg = tiny(synthetic_dataset, tmp_path / "whole", dagger=2, dagger_replay=replay, dagger_epochs=2)
     results = pretrain(cfg, progress=False)
     log = [json.loads(line) for line in (tmp_path / "whole" / "log.jsonl").read_text().splitlines()]
-    assert [r["round"] for r in log] == [0, 1, 2]
-    assert log[0]["train_samples"] < log[1]["train_samples"] < log[2]["train_samples"]
-    assert results["train_samples"] == log[-1]["train_samples"]
+    assert [r["round"] for r in log] == [0, 1, 1, 2, 2]
+    if replay is None:  # every round trains on the whole aggregate
+        assert log[0]["train_samples"] < log[1]["train_samples"] < log[3]["train_samples"]
+        assert results["train_samples"] == log[-1]["train_samples"]
+    else:  # the round's new samples and half as many earlier ones
+        sizes = load_torch(tmp_path / "whole" / "last.pt")["dagger_round_sizes"]
+        assert [log[1]["train_samples"], log[3]["train_samples"]] == [round(1.5 * n) for n in sizes]
+        assert results["train_samples"] == log[0]["train_samples"] + sum(sizes)
     # interrupted after the expert round and again inside DAgger: the same weights
     part = replace(cfg, out=str(tmp_path / "part"))
     assert pretrain(part, progress=False, stop_after=1)["interrupted_after"] == 1
     assert pretrain(replace(part, resume=True), progress=False, stop_after=2)["interrupted_after"] == 2
-    assert load_torch(tmp_path / "part" / "last.pt")["dagger_rounds_collected"] == 1
+    assert load_torch(tmp_path / "part" / "last.pt")["dagger_rounds_collected"] == 1  # inside round 1
     pretrain(replace(part, resume=True), progress=False)
     whole = load_torch(tmp_path / "whole" / "last.pt")
     resumed = load_torch(tmp_path / "part" / "last.pt")
@@ -183,3 +189,22 @@ def test_action_feedback_reaches_the_representation(synthetic):
     e = model.config.action_embed
     torch.testing.assert_close(a[..., -e:], model.feedback_embedding.weight[0].expand_as(a[..., -e:]))
     torch.testing.assert_close(b[..., -e:], model.feedback_embedding.weight[1].expand_as(b[..., -e:]))
+
+
+def test_a_replay_round_holds_its_new_samples_and_distinct_earlier_ones():
+    from pretrain.train import round_samples
+    from pretrain.trajectories import Samples
+
+    n = 50
+    aggregate = Samples(windows=np.arange(n)[:, None].repeat(2, 1), targets=np.zeros(n, np.int64),
+                        labels=np.arange(n) % 6, episode=np.arange(n))
+    cfg = tiny("x", "y", dagger_replay=2.0)
+    chosen = round_samples(aggregate, 40, 1, cfg)  # 10 new samples, 20 of the 40 earlier ones
+    rows = chosen.episode
+    assert len(rows) == 30 and set(range(40, 50)) <= set(rows.tolist())
+    old = rows[rows < 40]
+    assert len(old) == 20 and len(set(old.tolist())) == 20
+    np.testing.assert_array_equal(chosen.windows[:, 0], rows)  # rows stay whole
+    np.testing.assert_array_equal(round_samples(aggregate, 40, 1, cfg).episode, rows)  # seeded
+    assert len(round_samples(aggregate, 40, 1, replace(cfg, dagger_replay=None))) == n
+    assert len(round_samples(aggregate, 5, 1, cfg)) == 50  # at most every earlier sample

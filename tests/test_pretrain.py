@@ -222,3 +222,15 @@ def test_cli_end_to_end_on_smoke(smoke_dataset, tmp_path, capsys):
     assert "best (val_sr): epoch 1" in printed and (out / "best.pt").exists()
     assert main(["evaluate", "--dataset", str(smoke_dataset), "--split", "val", "--agent",
                  str(out / "best.pt"), "--episodes-limit", "10"]) == 0
+
+
+def test_a_limited_validation_takes_episodes_from_every_room(synthetic):
+    """K of the val episodes spread over the list (stored room by room): every val room takes
+    part, where the first K were one room's."""
+    from toolkit.evaluate import split_episodes
+
+    every = split_episodes(synthetic, "val")
+    some = split_episodes(synthetic, "val", 4)
+    assert len(some) == 4 and set(some[:, 0]) == set(every[:, 0])
+    assert (np.diff([np.flatnonzero((every == row).all(1))[0] for row in some]) > 0).all()  # in order
+    np.testing.assert_array_equal(split_episodes(synthetic, "val", 10**6), every)

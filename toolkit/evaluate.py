@@ -53,14 +53,19 @@ def _dataset(dataset, split: str, features: str = "auto"):
 
 
 def split_episodes(dataset, split: str, limit: int | None = None) -> np.ndarray:
-    """The split's fixed episodes (E, 4): scene index, start (global id), target, L_opt."""
+    """The split's fixed episodes (E, 4): scene index, start (global id), target, L_opt.
+
+    ``limit`` K: K of them spread evenly over the whole list, in its order (the episodes are
+    stored room by room, so every room type takes part; the first K would be one room's).
+    """
     episodes = dataset.episodes.get(split)
     if episodes is None or len(episodes) == 0:
         raise CrgnavError(f"{dataset.path} has no {split} episodes")
     if limit is not None:
         if limit < 1:
             raise CrgnavError("--episodes-limit must be at least 1")
-        episodes = episodes[:limit]
+        if limit < len(episodes):
+            episodes = episodes[np.linspace(0, len(episodes) - 1, limit).round().astype(np.int64)]
     if (episodes[:, 3] < 1).any():
         raise CrgnavError(f"{dataset.path} has {split} episodes with an unreachable target")
     return episodes

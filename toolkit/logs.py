@@ -17,7 +17,7 @@ from typing import Any
 TB_DIR = "tb"
 # bookkeeping keys of a row: the x axis or labels, not curves
 NOT_SCALARS = frozenset({"kind", "time", "episodes", "steps", "updates", "epoch", "round", "seconds", "init",
-                         "rank", "world_size"})
+                         "rank", "world_size", "elapsed"})
 
 
 def scalar_tags(row: dict[str, Any], prefix: str | None = None) -> dict[str, float]:
