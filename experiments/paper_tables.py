@@ -46,7 +46,8 @@ from toolkit.metrics import aggregate_runs
 # the campaign runs.
 BUDGETS = {
     "tiny": {"pretrain": ["--episodes", "40", "--epochs", "1", "--val-episodes", "20", "--dagger", "1",
-                          "--dagger-episodes", "20"],
+                          "--dagger-episodes", "20", "--d-model", "32", "--heads", "2", "--layers", "1",
+                          "--hidden", "32", "--ffn-dim", "32", "--bc-hidden", "32", "--baseline-dim", "32"],
              "finetune_steps": 400, "eval_every": 20, "eval_episodes": 16, "eval_runs": 2},
     "cpu": {"pretrain": ["--episodes", "12000", "--epochs", "3", "--dagger", "3"],
             "finetune_steps": 40000, "eval_every": 1000, "eval_episodes": 0, "eval_runs": 3},

@@ -94,13 +94,15 @@ def options_of(source: type, *, exclude: tuple[str, ...] = (), overrides: bool =
 
     ``overrides``: the copies default to None ("not given": the value comes from elsewhere,
     e.g. a checkpoint's config); else to the source's defaults. ``rename``: source field ->
-    name in this class (``{"variant": "model"}`` gives ``--model``); ``choices``: source field
-    -> the choices of its copy (a registry the source module cannot import). The copies are listed
-    in ``cls.OPTIONS_OF`` as (name here, name in ``source``), for :func:`source_values`.
+    name in this class (a field with a ``flag`` of its own is copied under it: ``variant``
+    becomes ``model``, ``--model``); ``choices``: source field -> the choices of its copy (a
+    registry the source module cannot import). The copies are listed in ``cls.OPTIONS_OF``
+    as (name here, name in ``source``), for :func:`source_values`.
     """
-    rename = rename or {}
     docs = field_docs(source)
-    rename = {**{f.name: f.metadata['flag'] for f in dataclasses.fields(source) if f.metadata.get('flag')}, **rename}
+    # a source field with its own flag name (variant -> --model) is copied under that name
+    rename = {**{f.name: f.metadata["flag"] for f in dataclasses.fields(source) if f.metadata.get("flag")},
+              **(rename or {})}
 
     def decorate(cls: type) -> type:
         annotations = dict(cls.__dict__.get("__annotations__", {}))
