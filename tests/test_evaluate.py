@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -395,3 +396,78 @@ def test_cli_unknown_acting_is_one_line(synthetic_dataset, capsys):
     assert main(["evaluate", "--dataset", str(synthetic_dataset), "--agent", "expert", "--acting", "softmax"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--acting" in err[0] and "greedy" in err[0]
+
+
+# ---------------------------------------------------------------------- per-episode records, DTS, SoftSPL
+def test_expert_records_and_metrics(synthetic):
+    res = evaluate_agent(synthetic, "val", "expert", runs=2, seed=3)
+    eps = split_episodes(synthetic, "val")
+    rec = res["episode_records"]
+    scenes = [synthetic.scenes[i] for i in eps[:, 0]]
+    assert rec["scene"] == [s.scene_id for s in scenes] and rec["room_type"] == [s.room_type for s in scenes]
+    assert [s.offset + st for s, st in zip(scenes, rec["start"])] == eps[:, 1].tolist()  # scene-local ids
+    assert rec["target"] == eps[:, 2].tolist() and rec["l_opt"] == eps[:, 3].tolist()
+    assert [r["seed"] for r in rec["runs"]] == [3, 4]
+    for run in rec["runs"]:
+        assert run["success"] == [1] * len(eps) and run["length"] == rec["l_opt"]
+        assert run["outcome"] == ["success"] * len(eps)
+        assert run["dts"] == [0] * len(eps) and run["dts_m"] == [0.0] * len(eps)
+        assert run["soft_spl"] == [1.0] * len(eps)
+    o = res["overall"]
+    assert (o["soft_spl"], o["dts"], o["dts_m"], o["soft_spl_std"]) == (1.0, 0.0, 0.0, 0.0)
+    assert sum(b["episodes"] for b in res["per_l_opt"].values()) == len(eps)
+    iv = res["intervals"]
+    assert iv["rooms"] == 2 and iv["resamples"] == 10_000 and iv["level"] == 0.95
+    assert (iv["sr"]["low"], iv["sr"]["high"], iv["spl"]["low"]) == (1.0, 1.0, 1.0)  # a constant: zero width
+
+
+class _KeepHistory:
+    """The random agent, keeping the evaluator's history (its last entry: the final state)."""
+
+    def __init__(self):
+        self.agent, self.history = RandomAgent(), None
+
+    def reset(self, targets, seed):
+        self.agent.reset(targets, seed)
+
+    def act(self, rows, states, targets, prev, history):
+        self.history = history
+        return self.agent.act(rows, states, targets, prev, history)
+
+
+def test_distance_to_success_follows_its_definition(synthetic):
+    """DTS, in steps and metres, and SoftSPL of random episodes against a plain loop over
+    each room's success states."""
+    eps = split_episodes(synthetic, "val")
+    agent = _KeepHistory()
+    results = play_episodes(synthetic, "val", agent, 4, eps)
+    assert any(r.success for r in results) and not all(r.success for r in results)
+    for r, e, h in zip(results, eps, agent.history):
+        final, target, scene = h[-1], int(e[2]), synthetic.scenes[int(e[0])]
+        goals = [g for g in range(scene.offset, scene.stop) if synthetic.goal[g, target]]
+        metres = min(math.dist(synthetic.states[final, :2], synthetic.states[g, :2]) for g in goals)
+        assert r.dts == synthetic.distance[final, target] - 1 and r.dts_m == pytest.approx(metres)
+        assert r.dts >= 0 and (r.dts == 0) >= r.success  # 0 on every success
+        progress = min(max(1 - r.dts / (r.l_opt - 1), 0), 1)
+        assert r.soft_spl == pytest.approx(progress * r.l_opt / max(r.length, r.l_opt))
+
+
+def test_cli_single_run_intervals_and_records(synthetic_dataset, synthetic, tmp_path, capsys):
+    out = tmp_path / "r.json"
+    base = ["evaluate", "--dataset", str(synthetic_dataset), "--split", "test", "--agent", "random"]
+    assert main([*base, "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    overall = next(line for line in printed.splitlines() if line.startswith("overall"))
+    assert "(-)" in overall and "(0.0)" not in overall  # one run has no spread
+    assert "95% interval (bootstrap over the 2 room(s), then their episodes; 10,000 resamples): SR [" in printed
+    assert "SoftSPL" in printed and "10+" in printed
+    data = json.loads(out.read_text())
+    rec, n = data["episode_records"], len(synthetic.episodes["test"])
+    assert len(rec["scene"]) == n and len(rec["runs"]) == 1 and len(rec["runs"][0]["success"]) == n
+    assert sum(rec["runs"][0]["success"]) / n == pytest.approx(data["overall"]["sr"])
+    iv = data["intervals"]
+    assert iv["sr"]["low"] <= data["overall"]["sr"] <= iv["sr"]["high"] and iv["seed"] == 0
+    assert set(data["per_l_opt"]) == {"1-4", "5-9", "10+"} and "soft_spl" in data["overall"]
+    assert main([*base, "--resamples", "0", "--json", str(out)]) == 0
+    assert "% interval (" not in capsys.readouterr().out
+    assert json.loads(out.read_text())["intervals"] is None

@@ -15,7 +15,12 @@ random and expert agents have no logits: acting modes do not apply to them, and
 ``--done-mask`` is an error.
 
 Besides SR / SPL, every run's episodes are broken down by how they ended
-(:func:`toolkit.metrics.failure_breakdown`; the mean over runs is under ``"failures"``).
+(:func:`toolkit.metrics.failure_breakdown`; the mean over runs is under ``"failures"``), and
+scored by SoftSPL and the distance to success at the end, per L_opt bucket too
+(``"per_l_opt"``). SR and SPL get a 95 % interval from the hierarchical bootstrap over the
+split's rooms and their episodes (:mod:`toolkit.stats`; ``--resamples``, seeded by ``--seed``).
+Every run's per-episode outcomes are kept (``"episode_records"``, :func:`episode_records`), so
+that ``toolkit compare`` can pair any two result files of the same episodes.
 :func:`evaluate_agent` is the same evaluation as a function, for periodic validation inside
 training loops.
 """
@@ -35,11 +40,15 @@ from toolkit.metrics import (
     EpisodeResult,
     aggregate_failures,
     aggregate_runs,
+    distance_to_success,
     failure_breakdown,
     format_table,
+    soft_spl,
+    spl_values,
     summarize,
 )
 from toolkit.offline.dataset import FEATURES_MODES
+from toolkit.stats import LEVEL, RESAMPLES, bootstrap_mean
 
 
 def _dataset(dataset, split: str, features: str = "auto"):
@@ -70,8 +79,10 @@ def play_episodes(dataset, split: str, agent, seed: int, episodes: np.ndarray,
                   progress=None) -> list[EpisodeResult]:
     """Play ``episodes`` (rows of :func:`split_episodes`) in lockstep; one result per row.
 
-    Each result records how the episode ended and, where the dataset has detections
-    (``dataset.present``), whether the target was in view at Done and at any visited state.
+    Each result records how the episode ended, the distance to success at the end and
+    SoftSPL (:func:`toolkit.metrics.distance_to_success`, :func:`toolkit.metrics.soft_spl`)
+    and, where the dataset has detections (``dataset.present``), whether the target was in
+    view at Done and at any visited state.
     """
     from toolkit.env import step_states
 
@@ -107,6 +118,8 @@ def play_episodes(dataset, split: str, agent, seed: int, episodes: np.ndarray,
             progress.update(len(ended))
     present = dataset.present
     outcome = np.where(success, "success", np.where(called_done, "done_not_goal", "timeout"))
+    dts, dts_m = distance_to_success(dataset, states, targets)
+    soft = soft_spl(dts, length, episodes[:, 3])
     results = []
     for i in range(n):
         visited = np.asarray(history[i], np.int64)
@@ -118,8 +131,57 @@ def play_episodes(dataset, split: str, agent, seed: int, episodes: np.ndarray,
             success=bool(success[i]), length=int(length[i]), l_opt=int(episodes[i, 3]),
             room_type=dataset.scenes[scenes[i]].room_type, scene=dataset.scenes[scenes[i]].scene_id,
             target=int(targets[i]), start=int(episodes[i, 1]), outcome=str(outcome[i]),
-            done_in_view=in_view, distinct_states=len(np.unique(visited)), target_seen=seen))
+            done_in_view=in_view, distinct_states=len(np.unique(visited)), target_seen=seen,
+            dts=int(dts[i]) if dts[i] >= 0 else None, dts_m=float(dts_m[i]) if np.isfinite(dts_m[i]) else None,
+            soft_spl=float(soft[i])))
     return results
+
+
+def episode_records(dataset, episodes: np.ndarray, runs: list[list[EpisodeResult]], seeds: list[int]) -> dict:
+    """Every run's per-episode outcomes as column lists (compact JSON).
+
+    Episode columns, one entry per row of ``episodes``: ``scene`` (scene id), ``room_type``,
+    ``start`` (the *scene-local* start state id, as in the file: the same whichever splits
+    were loaded), ``target`` (category index), ``l_opt``. ``runs``: per run, ``seed`` and the
+    columns ``success`` (0 / 1), ``length`` (actions including Done), ``outcome``
+    (:data:`toolkit.metrics.OUTCOMES`), ``dts`` (optimal actions left, ``None`` where the
+    target is unreachable), ``dts_m`` (metres, 3 decimals), ``soft_spl`` (6 decimals).
+    ``(scene, start, target)`` identifies an episode across files.
+    """
+    scenes = episodes[:, 0].astype(np.int64)
+    offsets = np.array([s.offset for s in dataset.scenes], np.int64)
+    return {
+        "scene": [dataset.scenes[i].scene_id for i in scenes.tolist()],
+        "room_type": [dataset.scenes[i].room_type for i in scenes.tolist()],
+        "start": (episodes[:, 1].astype(np.int64) - offsets[scenes]).tolist(),
+        "target": episodes[:, 2].astype(np.int64).tolist(),
+        "l_opt": episodes[:, 3].astype(np.int64).tolist(),
+        "runs": [{
+            "seed": int(seed),
+            "success": [int(r.success) for r in results],
+            "length": [r.length for r in results],
+            "outcome": [r.outcome for r in results],
+            "dts": [r.dts for r in results],
+            "dts_m": [None if r.dts_m is None else round(r.dts_m, 3) for r in results],
+            "soft_spl": [None if r.soft_spl is None else round(r.soft_spl, 6) for r in results],
+        } for seed, results in zip(seeds, runs)],
+    }
+
+
+def record_intervals(records: dict, resamples: int = RESAMPLES, seed: int = 0, level: float = LEVEL) -> dict:
+    """The bootstrap intervals of SR and SPL from :func:`episode_records`: per episode the
+    mean over runs, resampled over the rooms (scenes) and then their episodes
+    (:func:`toolkit.stats.bootstrap_mean`)."""
+    rooms = np.asarray(records["scene"])
+    l_opt = np.asarray(records["l_opt"])
+    success = np.array([run["success"] for run in records["runs"]], np.float64)  # (R, E)
+    length = np.array([run["length"] for run in records["runs"]], np.int64)
+    values = {"sr": success.mean(axis=0), "spl": spl_values(success, length, l_opt).mean(axis=0)}
+    out: dict = {"method": "hierarchical bootstrap: rooms, then episodes within them (toolkit.stats)",
+                 "level": level, "resamples": resamples, "seed": seed, "rooms": len(np.unique(rooms))}
+    for name, v in values.items():
+        out[name] = bootstrap_mean(v, rooms, resamples=resamples, level=level, seed=seed).as_dict()
+    return out
 
 
 def has_acting(agent) -> bool:
@@ -130,7 +192,8 @@ def has_acting(agent) -> bool:
 
 def evaluate_agent(dataset, split: str, agent, runs: int = 1, seed: int = 0,
                    episodes_limit: int | None = None, progress: bool = False,
-                   acting: str = "sample", done_mask: bool = False, device=None) -> dict:
+                   acting: str = "sample", done_mask: bool = False, device=None,
+                   resamples: int = RESAMPLES) -> dict:
     """Mean and std over ``runs`` of every metric on the split's fixed episodes.
 
     ``dataset``: a path or an :class:`OfflineDataset`; ``agent``: an agent object or a
@@ -141,15 +204,19 @@ def evaluate_agent(dataset, split: str, agent, runs: int = 1, seed: int = 0,
     so it plays once whatever ``runs`` says. ``device``: where a checkpoint given as a spec
     computes (:func:`toolkit.device.resolve_device`; None: the CPU).
 
-    Returns :func:`toolkit.metrics.aggregate_runs`'s dict (``"runs"``: the runs played) plus
-    ``"per_run"`` (each run's overall metrics), ``"failures"``
-    (:func:`toolkit.metrics.aggregate_failures`), ``"acting"`` and ``"done_mask"`` (``None``
-    for an agent without acting modes) and ``"runs_requested"``.
+    Returns :func:`toolkit.metrics.aggregate_runs`'s dict (``"runs"``: the runs played;
+    ``"per_l_opt"``: per L_opt bucket) plus ``"per_run"`` (each run's overall metrics),
+    ``"failures"`` (:func:`toolkit.metrics.aggregate_failures`), ``"acting"`` and
+    ``"done_mask"`` (``None`` for an agent without acting modes), ``"runs_requested"``,
+    ``"intervals"`` (:func:`record_intervals` with ``resamples``, seeded by ``seed``; ``None``
+    when ``resamples`` is 0) and ``"episode_records"`` (:func:`episode_records`).
     """
     from toolkit.agents import load_agent
 
     if runs < 1:
         raise CrgnavError("--runs must be at least 1")
+    if resamples < 0:
+        raise CrgnavError("--resamples must be at least 0")
     check_acting(acting)
     dataset = _dataset(dataset, split)
     episodes = split_episodes(dataset, split, episodes_limit)
@@ -164,28 +231,35 @@ def evaluate_agent(dataset, split: str, agent, runs: int = 1, seed: int = 0,
 
     if neural:
         agent = agent.with_acting(acting, done_mask)
-    summaries, breakdowns = [], []
+    summaries, breakdowns, played_runs = [], [], []
     with tqdm(total=played * len(episodes), unit="episode", desc=f"evaluate {split}",
               disable=None if progress else True, leave=False) as bar:
         for r in range(played):
             results = play_episodes(dataset, split, agent, seed + r, episodes, bar)
             summaries.append(summarize(results))
             breakdowns.append(failure_breakdown(results))
+            played_runs.append(results)
     out = aggregate_runs(summaries)
     out["per_run"] = [s["overall"] for s in summaries]
     out["failures"] = aggregate_failures(breakdowns)
     out["acting"] = acting if neural else None
     out["done_mask"] = bool(done_mask) if neural else None
     out["runs_requested"] = runs
+    records = episode_records(dataset, episodes, played_runs, [seed + r for r in range(played)])
+    out["intervals"] = record_intervals(records, resamples, seed) if resamples else None
+    out["episode_records"] = records
     return out
 
 
 def json_payload(result: dict, *, agent: str, dataset_path, dataset, split: str, seed: int,
                  episodes_limit: int | None = None) -> dict:
-    """What ``toolkit evaluate --json`` writes, from :func:`evaluate_agent`'s result."""
+    """What ``toolkit evaluate --json`` writes, from :func:`evaluate_agent`'s result (the
+    per-episode records last, after everything a reader looks at)."""
     return {
         "overall": result["overall"],
         "per_room_type": result["per_room_type"],
+        "per_l_opt": result["per_l_opt"],
+        "intervals": result["intervals"],
         "failures": result["failures"],
         "runs": result["runs"],
         "runs_requested": result["runs_requested"],
@@ -198,6 +272,7 @@ def json_payload(result: dict, *, agent: str, dataset_path, dataset, split: str,
         "seed": seed,
         "episodes_limit": episodes_limit,
         "per_run": result["per_run"],
+        "episode_records": result["episode_records"],
     }
 
 
@@ -231,6 +306,9 @@ class EvaluateConfig:
     features: str = option("auto", choices=FEATURES_MODES)
     """where the backbone maps are read from: memory, file (on demand) or auto (memory when
     they fit); also the environment variable CRGNAV_FEATURES"""
+    resamples: int = option(RESAMPLES, min=0, max=1_000_000)
+    """bootstrap resamples of the 95% intervals of SR and SPL (over the rooms, then their
+    episodes; seeded by --seed); 0: no intervals"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -254,7 +332,7 @@ def run(args: argparse.Namespace) -> int:
     agent = load_agent(cfg.agent, dataset, cfg.seed, device)
     result = evaluate_agent(dataset, cfg.split, agent, runs=cfg.runs, seed=cfg.seed,
                             episodes_limit=cfg.episodes_limit, progress=True,
-                            acting=cfg.acting, done_mask=cfg.done_mask)
+                            acting=cfg.acting, done_mask=cfg.done_mask, resamples=cfg.resamples)
     if result["runs"] < cfg.runs:
         print(f"note: greedy acting is deterministic, so 1 run instead of {cfg.runs} (use --acting sample "
               "for the spread over runs)")
