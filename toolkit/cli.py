@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "import-ai2thor": "a crgnav dataset from AI2-THOR offline scene folders",
     "export-ai2thor": "a crgnav dataset as AI2-THOR offline scene folders",
     "evaluate": "score an agent on a split's fixed evaluation episodes",
+    "compare": "paired difference of evaluate results on the same episodes: interval, p-value, MDE",
     "pretrain": "supervised pretraining on Dijkstra expert trajectories",
     "finetune": "A3C fine-tuning over the offline graph",
     "quickstart": "the whole pipeline on a preset: build, pretrain, finetune, evaluate, figures",
@@ -55,6 +56,8 @@ def command_module(name: str):
         from toolkit.interop.ai2thor import exporter as module
     elif name == "evaluate":
         from toolkit import evaluate as module
+    elif name == "compare":
+        from toolkit import compare as module
     elif name == "pretrain":
         from pretrain import train as module
     elif name == "finetune":

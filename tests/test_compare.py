@@ -1,0 +1,160 @@
+"""toolkit compare: paired differences of result files written by toolkit evaluate --json on
+the synthetic dataset; the episode matching; every kind of bad input as one line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from toolkit.cli import main
+from toolkit.compare import compare, load_groups, load_result
+from toolkit.errors import CrgnavError
+from toolkit.stats import paired_difference
+
+
+@pytest.fixture(scope="module")
+def results(synthetic_dataset, tmp_path_factory) -> dict:
+    """Result files on the synthetic test split: random (seeds 0, 1, 2; 2 runs each), expert,
+    random on the first 5 episodes, random on the val split."""
+    folder = tmp_path_factory.mktemp("results")
+    base = ["evaluate", "--dataset", str(synthetic_dataset), "--agent"]
+    out = {}
+    for name, args in {"random0": ["random", "--runs", "2", "--seed", "0"],
+                       "random1": ["random", "--runs", "2", "--seed", "10"],
+                       "random2": ["random", "--runs", "2", "--seed", "20"],
+                       "expert": ["expert"], "short": ["random", "--episodes-limit", "5"]}.items():
+        out[name] = folder / f"{name}.json"
+        assert main([*base, *args, "--split", "test", "--json", str(out[name])]) == 0
+    out["val"] = folder / "val.json"
+    assert main([*base, "random", "--split", "val", "--json", str(out["val"])]) == 0
+    return out
+
+
+def _edited(path, tmp_path, name, edit) -> str:
+    data = json.loads(path.read_text())
+    edit(data)
+    target = tmp_path / name
+    target.write_text(json.dumps(data))
+    return str(target)
+
+
+def test_cli_random_against_expert(results, tmp_path, capsys):
+    out = tmp_path / "cmp.json"
+    assert main(["compare", str(results["random0"]), str(results["expert"]), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    random, expert = (json.loads(results[k].read_text())["overall"] for k in ("random0", "expert"))
+    data = json.loads(out.read_text())
+    assert data["episodes"] == random["episodes"] and data["rooms"] == 2 and data["split"] == "test"
+    (row,) = data["comparisons"]
+    assert (row["a"], row["b"]) == ("A", "B")
+    for metric in ("sr", "spl"):
+        m = row[metric]
+        assert m["a"] == pytest.approx(random[metric]) and m["b"] == pytest.approx(expert[metric]) == 1.0
+        assert m["difference"] == pytest.approx(1.0 - random[metric])
+        assert 0 < m["low"] <= m["difference"] <= m["high"] <= 1.0
+        assert m["p_value"] == pytest.approx(2 / 10_001)  # the expert is better in every replicate
+        assert m["mde"] > 0
+    assert data["groups"][0]["runs"] == [2] and data["config"]["resamples"] == 10_000
+    sr_line = next(line for line in printed.splitlines() if line.startswith("SR (%): B - A"))
+    assert f"+{100 * (1 - random['sr']):.1f}" in sr_line and "0.0002" in sr_line
+    assert "MDE" in printed and f"wrote {out}" in printed
+
+
+def test_the_difference_is_the_paired_bootstrap_of_the_records(results):
+    """The numbers are toolkit.stats.paired_difference of the per-episode values (each file's
+    runs averaged per episode) in the sorted order of the episode keys, rooms by scene id."""
+    a, b = load_result(results["random0"]), load_result(results["expert"])
+    got = compare(load_groups([str(results["random0"]), str(results["expert"])]), resamples=2000, seed=4)
+    order_a = sorted(range(len(a.keys)), key=lambda i: a.keys[i])
+    order_b = [b.keys.index(a.keys[i]) for i in order_a]
+    want = paired_difference(a.success.mean(axis=0)[order_a], b.success.mean(axis=0)[order_b], a.rooms[order_a],
+                             resamples=2000, seed=4)
+    assert got["comparisons"][0]["sr"]["low"] == want.low and got["comparisons"][0]["sr"]["se"] == want.se
+    assert a.runs == 2 and a.success.shape == (2, len(a.keys))
+
+
+def test_groups_of_seeds_and_episode_order(results, tmp_path):
+    seeds = ",".join(str(results[f"random{i}"]) for i in range(3))
+    got = compare(load_groups([seeds, str(results["expert"])]), resamples=2000)
+    srs = [json.loads(results[f"random{i}"].read_text())["overall"]["sr"] for i in range(3)]
+    sr = got["comparisons"][0]["sr"]
+    assert sr["a"] == pytest.approx(np.mean(srs)) and sr["difference"] == pytest.approx(1 - np.mean(srs))
+    assert got["groups"][0]["runs"] == [2, 2, 2]
+
+    def reverse(data):  # the same episodes in another order
+        rec = data["episode_records"]
+        for key in ("scene", "room_type", "start", "target", "l_opt"):
+            rec[key] = rec[key][::-1]
+        for run in rec["runs"]:
+            for key, column in run.items():
+                if isinstance(column, list):
+                    run[key] = column[::-1]
+
+    flipped = _edited(results["random1"], tmp_path, "flipped.json", reverse)
+    same = compare(load_groups([str(results["random1"]), str(results["expert"])]), resamples=2000)
+    other = compare(load_groups([flipped, str(results["expert"])]), resamples=2000)
+    assert other["comparisons"] == same["comparisons"]  # matched by (scene, start, target)
+    # a third group is compared with the first as well
+    three = compare(load_groups([str(results["random0"]), str(results["expert"]), seeds]), resamples=500)
+    assert [(c["a"], c["b"]) for c in three["comparisons"]] == [("A", "B"), ("A", "C")]
+
+
+def _old(data):
+    del data["episode_records"]
+
+
+def _success_two(data):
+    data["episode_records"]["runs"][0]["success"][3] = 2
+
+
+def _short_length(data):
+    data["episode_records"]["runs"][1]["length"] = data["episode_records"]["runs"][1]["length"][:-1]
+
+
+def _other_build(data):
+    data["dataset_fingerprint"] = "another-build"
+
+
+def _other_l_opt(data):
+    data["episode_records"]["l_opt"][0] += 1
+
+
+@pytest.mark.parametrize(("bad", "message"), [
+    ("missing", "result file not found"),
+    ("text", "not valid JSON"),
+    ("foreign", "not a result of toolkit evaluate --json"),
+    (_old, "has no per-episode records (written by an older toolkit evaluate)"),
+    (_success_two, "episode_records.runs[0].success[3] is 2, not 0 or 1"),
+    (_short_length, "episode_records.runs[1].length has"),
+    (_other_build, "different dataset builds"),
+    (_other_l_opt, "disagree on L_opt"),
+    ("val", "scores the val split"),
+    ("short", "not of the same episodes (5 and 24 episodes"),
+])
+def test_bad_input_is_one_line(results, tmp_path, capsys, bad, message):
+    if bad == "missing":
+        path = str(tmp_path / "nope.json")
+    elif bad == "text":
+        (tmp_path / "t.json").write_text("{not json")
+        path = str(tmp_path / "t.json")
+    elif bad == "foreign":
+        (tmp_path / "f.json").write_text(json.dumps({"hello": [1, 2]}))
+        path = str(tmp_path / "f.json")
+    elif isinstance(bad, str):
+        path = str(results[bad])
+    else:
+        path = _edited(results["random0"], tmp_path, "edited.json", bad)
+    assert main(["compare", str(results["random1"]), path]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("toolkit compare: error:") and message in err[0], err
+
+
+def test_groups_are_checked(results, capsys):
+    with pytest.raises(CrgnavError, match="at least 2 groups"):
+        load_groups([str(results["random0"])])
+    with pytest.raises(CrgnavError, match="names a file twice"):
+        load_groups([f"{results['random0']},{results['random0']}", str(results["expert"])])
+    assert main(["compare"]) == 2
+    assert "required" in capsys.readouterr().err
