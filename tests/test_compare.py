@@ -1,9 +1,13 @@
 """toolkit compare: paired differences of result files written by toolkit evaluate --json on
-the synthetic dataset; the episode matching; every kind of bad input as one line."""
+the synthetic dataset; the episode matching; every kind of bad input as one line. And
+experiments/eval_size.py on simulated result files with known answers."""
 
 from __future__ import annotations
 
 import json
+import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,3 +162,78 @@ def test_groups_are_checked(results, capsys):
         load_groups([f"{results['random0']},{results['random0']}", str(results["expert"])])
     assert main(["compare"]) == 2
     assert "required" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------- experiments/eval_size.py
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import eval_size  # noqa: E402
+
+PER_ROOM, NUM_ROOMS = 60, 8
+
+
+def _simulated(path: Path, success: np.ndarray) -> str:
+    """A result file in toolkit evaluate --json's format: one run of NUM_ROOMS x PER_ROOM episodes."""
+    n = NUM_ROOMS * PER_ROOM
+    records = {"scene": [f"room{i // PER_ROOM}" for i in range(n)], "room_type": ["kitchen"] * n,
+               "start": [i % PER_ROOM for i in range(n)], "target": [3] * n, "l_opt": [5] * n,
+               "runs": [{"seed": 0, "success": success.astype(int).tolist(), "length": [5] * n}]}
+    path.write_text(json.dumps({"overall": {"sr": float(success.mean())}, "split": "test",
+                                "dataset_fingerprint": "simulated", "episode_records": records}))
+    return str(path)
+
+
+def test_eval_size_follows_the_bootstrap_by_hand(tmp_path, capsys):
+    """Two agents that succeed independently with probability 0.5 (no room effect): the
+    present half-width is 1.96 x the two-stage bootstrap's standard error, whose variance is
+    by hand S_B^2 / N + W / (N m) (S_B^2: the plug-in variance of the rooms' mean differences,
+    W: the mean within-room plug-in variance), so the 1/sqrt(n) law asks for
+    m (1.96 sd / 0.03)^2 episodes per room. Within 10 %: the percentile interval of 10,000
+    resamples estimates the width to about 1 % (2 % squared), and the percentile is close to
+    normal at 480 episodes."""
+    rng = np.random.default_rng(11)
+    a, b = rng.random(480) < 0.5, rng.random(480) < 0.5
+    out = tmp_path / "size.json"
+    argv = [_simulated(tmp_path / "a.json", a), _simulated(tmp_path / "b.json", b), "--json", str(out)]
+    assert eval_size.main(argv) == 0
+    d = (b.astype(float) - a).reshape(NUM_ROOMS, PER_ROOM)
+    var = d.mean(axis=1).var() / NUM_ROOMS + d.var(axis=1).mean() / (NUM_ROOMS * PER_ROOM)
+    want = PER_ROOM * (1.96 * math.sqrt(var) / 0.03) ** 2
+    plan = json.loads(out.read_text())["plan"]
+    assert plan["episodes_per_room"] == pytest.approx(want, rel=0.10)
+    assert plan["rooms"] == NUM_ROOMS and plan["present_episodes_per_room"] == PER_ROOM
+    assert plan["rooms_at_present_episodes"] == math.ceil(NUM_ROOMS * (plan["half_width"] / 0.03) ** 2)
+    printed = capsys.readouterr().out
+    assert (f"Episodes per room for +/- 3 SR points at 8 rooms, extrapolated by the 1/sqrt(n) law from the "
+            f"present +/- {100 * plan['half_width']:.2f} at 60: {plan['episodes_per_room']}.") in printed
+    data = json.loads(out.read_text())
+    assert [r["episodes_per_room"] for r in data["by_episodes_per_room"]] == [8, 15, 22, 30, 45, 60]
+    assert [r["rooms"] for r in data["by_rooms"]] == [2, 3, 4, 5, 6, 7, 8]
+    assert data["by_rooms"][-1]["half_width"] == data["by_episodes_per_room"][-1]["half_width"] == plan["half_width"]
+
+
+def test_eval_size_sees_a_room_part(tmp_path, capsys):
+    """B is 20 points better than A in half of the rooms and 20 worse in the others: the
+    rooms' part of the half-width is about 1.96 x 0.2 / sqrt(8) = 14 points, which no number
+    of episodes per room removes."""
+    rng = np.random.default_rng(12)
+    shift = np.repeat(np.where(np.arange(NUM_ROOMS) % 2 == 0, 0.2, -0.2), PER_ROOM)
+    a, b = rng.random(480) < 0.5, rng.random(480) < 0.5 + shift
+    out = tmp_path / "size.json"
+    assert eval_size.main([_simulated(tmp_path / "a.json", a), _simulated(tmp_path / "b.json", b),
+                           "--json", str(out)]) == 0
+    plan = json.loads(out.read_text())["plan"]
+    assert plan["room_part"] > 0.08 and plan["episodes_per_room_with_room_part"] is None
+    assert "not reachable at 8 rooms" in capsys.readouterr().out
+
+
+def test_eval_size_on_evaluate_files_and_bad_input(results, tmp_path, capsys):
+    assert eval_size.main([str(results["random0"]), str(results["expert"]), "--subsets", "2",
+                           "--resamples", "200"]) == 0
+    assert "Episodes per room for +/- 3 SR points at 2 rooms" in capsys.readouterr().out
+    old = _edited(results["random0"], tmp_path, "old.json", _old)
+    for argv, message in (([str(results["random0"])], "give two groups"),
+                          ([old, str(results["expert"])], "no per-episode records"),
+                          ([str(results["random0"]), str(results["val"])], "scores the val split")):
+        assert eval_size.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("experiments/eval_size.py: error:") and message in err[0], err
