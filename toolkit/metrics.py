@@ -206,11 +206,12 @@ def summarize(results: Sequence[EpisodeResult]) -> dict:
     """
     results = list(results)
     rooms = _room_order(r.room_type for r in results)
-    labels = [bucket_label(i) for i in range(len(L_OPT_BUCKETS))]
+    buckets = [l_opt_bucket(r.l_opt) for r in results]
     return {
         "overall": _summary(results),
         "per_room_type": {t: _summary([r for r in results if r.room_type == t]) for t in rooms},
-        "per_l_opt": {b: _summary([r for r in results if l_opt_bucket(r.l_opt) == b]) for b in labels},
+        "per_l_opt": {b: _summary([r for r, rb in zip(results, buckets) if rb == b])
+                      for b in map(bucket_label, range(len(L_OPT_BUCKETS)))},
     }
 
 
