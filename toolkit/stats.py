@@ -58,7 +58,7 @@ import numpy as np
 RESAMPLES = 10_000
 LEVEL = 0.95
 # replicates are drawn in chunks of at most this many (replicate, drawn episode) pairs, so
-# memory stays bounded (tens of MB) whatever the number of episodes
+# memory stays bounded (a few MB) whatever the number of episodes
 _CHUNK_ELEMENTS = 1 << 16
 
 
