@@ -112,6 +112,9 @@ class FinetuneConfig:
     """start afresh even if --out holds a run (overwrites it)"""
     progress: bool = True
     """progress bar"""
+    threads: int = option(0, min=0)
+    """torch CPU threads of the main process (validation); 0: the cores the workers leave
+    free (at least 1). Each worker computes on one thread"""
 
     def validate(self) -> FinetuneConfig:
         check_fields(self)
@@ -120,6 +123,8 @@ class FinetuneConfig:
         if self.resume and self.force:
             raise CrgnavError("--resume and --force contradict each other")
         check_workers(self.workers)
+        if self.threads:
+            check_workers(self.threads, "--threads")
         return self
 
     def model_overrides(self) -> dict[str, Any]:

@@ -480,7 +480,7 @@ def finetune(cfg: FinetuneConfig, worker: Callable | None = None) -> int:
     # one thread in the main process: the workers own the cores (oversubscribed OpenMP
     # threads spin: validation becomes many times slower on a busy 2-core machine)
     threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) - cfg.workers))
+    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) - cfg.workers))
     here = distributed.init("cpu")  # under torchrun: join the ranks (gloo), else the one process
     run = RunFolder(cfg.out, "finetune", "sr", resume=cfg.resume, force=cfg.force, main=here.is_main,
                     rank=here.rank if here.distributed else None)
