@@ -238,7 +238,106 @@ def _break(root: Path, case: str) -> list[str]:
         (fp / "visible_object_map_1.5.json").unlink()
     elif case == "unknown scene":
         return ["--scenes", "FloorPlan31"]
+    elif case in IMPORT_VALUES:
+        IMPORT_VALUES[case][0](root, fp)
     return ["--scenes", "FloorPlan21"]
+
+
+def _set_entry(path: Path, key: str, value) -> None:
+    with h5py.File(path, "a") as fh:
+        del fh[key]
+        if isinstance(value, str):
+            fh.create_group(key)  # an entry that is a group, not an array
+        else:
+            fh.create_dataset(key, data=value)
+
+
+def _edit_json(path: Path, edit) -> None:
+    data = json.loads(path.read_text()) if path.is_file() else None
+    path.write_text(json.dumps(edit(data)))
+
+
+def _add_node(fp: Path, key: str) -> None:
+    """A graph node with its feature and detection entries (so only the key itself is wrong)."""
+    _edit_json(fp / "graph.json", lambda g: {**g, "nodes": [*g["nodes"], {"id": key}]})
+    for name, value in (("resnet18_featuremap.hdf5", np.zeros((512, 7, 7))), ("detr_features_22cls.hdf5", np.zeros((100, 264)))):
+        with h5py.File(fp / name, "a") as fh:
+            fh.create_dataset(key, data=value)
+
+
+def _empty_features(fp: Path) -> None:
+    for key in (A, B, C):
+        _set_entry(fp / "resnet18_featuremap.hdf5", key, np.zeros((512, 0, 7), np.float32))
+
+
+EXPORT = {"format": "crgnav-ai2thor-export", "appearance_dim": 256, "attrs": {"image_size": 300}, "scenes": {}}
+SCENE = {"scene_id": "kitchen_val_07", "seed": 3, "spec": "{}"}
+
+
+def _export_json(root: Path, **fields) -> None:
+    (root / "crgnav.json").write_text(json.dumps({k: v for k, v in {**EXPORT, **fields}.items() if v is not None}))
+
+
+def _scene_json(fp: Path, info) -> None:
+    (fp / "crgnav_scene.json").write_text(json.dumps(info))
+
+
+def _without(d: dict, key: str) -> dict:
+    return {k: v for k, v in d.items() if k != key}
+
+
+F21 = "FloorPlan21: resnet18_featuremap.hdf5 entry"
+DET21 = "FloorPlan21: detr_features_22cls.hdf5 entry"
+# case -> (how to break the fixture, what the one error line says). Values that became inf,
+# scores above 1 and complex features were written to a file reported as written (exit 0);
+# malformed crgnav.json / crgnav_scene.json fields, list-valued visibility entries and
+# string, group or empty feature entries were an internal error (exit 70).
+IMPORT_VALUES = {
+    "features beyond float16": (lambda root, fp: _set_entry(fp / "resnet18_featuremap.hdf5", A,
+                                                             np.full((512, 7, 7), 1e6, np.float32)),
+                                f"{F21} {A}: the feature map holds values beyond the dataset's float16"),
+    "int64 features of 2^40": (lambda root, fp: _set_entry(fp / "resnet18_featuremap.hdf5", A,
+                                                            np.full((512, 7, 7), 2**40, np.int64)),
+                               f"{F21} {A}: the feature map holds values beyond"),
+    "complex features": (lambda root, fp: _set_entry(fp / "resnet18_featuremap.hdf5", A,
+                                                      np.ones((512, 7, 7), np.complex64)),
+                         f"{F21} {A} holds complex64 values, not real numbers"),
+    "string features": (lambda root, fp: _set_entry(fp / "resnet18_featuremap.hdf5", A, np.array([b"x"] * 4)),
+                        f"{F21} {A} holds |S1 values, not real numbers"),
+    "group features": (lambda root, fp: _set_entry(fp / "resnet18_featuremap.hdf5", A, "group"),
+                       f"{F21} {A} is a group, not an array"),
+    "empty features": (lambda root, fp: _empty_features(fp), f"{F21} {A} is empty"),
+    "DETR appearance beyond float16": (
+        lambda root, fp: _set_entry(fp / "detr_features_22cls.hdf5", C,
+                                    np.concatenate([np.full((1, 256), 1e6), [[0.9, 9, 0, 0, 30, 60, 150, 240]]], 1)),
+        f"{DET21} {C}: the appearance holds values beyond the dataset's float16"),
+    "confidence of 5": (
+        lambda root, fp: _set_entry(fp / "detr_features_22cls.hdf5", C,
+                                    np.concatenate([np.zeros((1, 256)), [[5, 9, 0, 0, 30, 60, 150, 240]]], 1)),
+        f"{DET21} {C}: a detection score of 5 is outside [0, 1]"),
+    "inf state key": (lambda root, fp: _add_node(fp, "inf|0.25|0|0"), "'inf|0.25|0|0' holds a value that is not a finite"),
+    "nan state key": (lambda root, fp: _add_node(fp, "nan|0.25|0|0"), "'nan|0.25|0|0' holds a value that is not a finite"),
+    "two keys of one pose": (lambda root, fp: _add_node(fp, "-0.250|1.001|0|0"),
+                             f"FloorPlan21: graph.json: state keys '{A}' and '-0.250|1.001|0|0' are one pose"),
+    "visibility of lists": (lambda root, fp: _edit_json(fp / "visible_object_map_1.5.json", lambda v: {FRIDGE: [[C]]}),
+                            f"visible_object_map_1.5.json: '{FRIDGE}' must map to a list of state keys"),
+    "visibility of dicts": (lambda root, fp: _edit_json(fp / "visible_object_map_1.5.json", lambda v: {FRIDGE: [{}]}),
+                            f"visible_object_map_1.5.json: '{FRIDGE}' must map to a list of state keys"),
+    "appearance_dim -1": (lambda root, fp: _export_json(root, appearance_dim=-1),
+                          "crgnav.json: field 'appearance_dim' must be a whole number between 1 and 256, got -1"),
+    "appearance_dim abc": (lambda root, fp: _export_json(root, appearance_dim="abc"),
+                           "crgnav.json: field 'appearance_dim' must be a whole number"),
+    "attrs 5": (lambda root, fp: _export_json(root, attrs=5), "crgnav.json: field 'attrs' must be an object"),
+    "no image_size": (lambda root, fp: _export_json(root, attrs={}), "crgnav.json: field 'attrs.image_size' is missing"),
+    "export a list": (lambda root, fp: (root / "crgnav.json").write_text("[1, 2]"), "is not a crgnav export description"),
+    "export scenes 5": (lambda root, fp: _export_json(root, scenes=5), "crgnav.json: field 'scenes' must be an object"),
+    "scene without seed": (lambda root, fp: _scene_json(fp, _without(SCENE, "seed")),
+                           "crgnav_scene.json: field 'seed' is missing"),
+    "scene seed x": (lambda root, fp: _scene_json(fp, {**SCENE, "seed": "x"}),
+                     "crgnav_scene.json: field 'seed' must be a whole number >= 0, got 'x'"),
+    "scene a list": (lambda root, fp: _scene_json(fp, [SCENE]), "crgnav_scene.json: not a crgnav scene description"),
+    "scene spec 5": (lambda root, fp: _scene_json(fp, {**SCENE, "spec": 5}), "crgnav_scene.json: field 'spec' must be"),
+}
 
 
 BAD = {"missing graph": "FloorPlan21: graph.json is missing", "graph not json": "FloorPlan21: graph.json is not valid JSON",
@@ -247,7 +346,8 @@ BAD = {"missing graph": "FloorPlan21: graph.json is missing", "graph not json": 
        "feature missing a state": f"FloorPlan21: resnet18_featuremap.hdf5 has no entry for state {B}",
        "detections wrong width": f"FloorPlan21: detr_features_22cls.hdf5 entry {A} has shape (100, 200)",
        "no detections": "FloorPlan21: no detection file", "no visibility": "FloorPlan21: no visibility map",
-       "unknown scene": "'FloorPlan31' is not an AI2-THOR scene"}
+       "unknown scene": "'FloorPlan31' is not an AI2-THOR scene",
+       **{case: needle for case, (_, needle) in IMPORT_VALUES.items()}}
 
 
 @pytest.mark.parametrize("case", list(BAD))
@@ -257,7 +357,22 @@ def test_bad_folder_is_one_error_line(case, tmp_path, capsys):
     rc = main(["import-ai2thor", str(root), "--out", str(tmp_path / "o.h5"), "--no-progress", *extra])
     err = capsys.readouterr().err
     assert rc == 2, err
-    assert err.count("\n") == 1 and err.startswith("toolkit import-ai2thor: error: ") and BAD[case] in err
+    assert err.count("\n") == 1 and err.startswith("toolkit import-ai2thor: error: ") and BAD[case] in err, err
+    assert not (tmp_path / "o.h5").exists() and not (tmp_path / "o.h5.parts").exists()  # nothing written
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--scenes", "5-3"], "bad scene range '5-3': it is empty"),
+    (["--scenes", ","], "names no scene"),
+    (["--seed", "-5"], "--seed must be >= 0"),
+])
+def test_bad_import_arguments_are_one_error_line(fixture_dir, tmp_path, capsys, argv, needle):
+    """``--scenes 5-3`` printed "up to date: 0 scenes" and wrote nothing with exit 0;
+    ``--seed -5`` was an internal error (exit 70)."""
+    rc = main(["import-ai2thor", str(fixture_dir), "--out", str(tmp_path / "o.h5"), "--no-progress", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and needle in err, err
+    assert not (tmp_path / "o.h5").exists()
 
 
 @pytest.mark.parametrize("make", ["no folder", "no scenes"])

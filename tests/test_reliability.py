@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -23,10 +24,9 @@ from toolkit.models import ModelConfig, build_model
 from toolkit.models.checkpoint import load_checkpoint, save_checkpoint
 from toolkit.offline import build as build_mod
 from toolkit.offline import schema
-from toolkit.offline.build import build_dataset
 from toolkit.offline.dataset import open_dataset
 from toolkit.offline.inspect import inspect_file
-from toolkit.offline.presets import BuildConfig, load_preset
+from toolkit.offline.presets import BuildConfig, load_preset, scene_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(d_model=32, heads=2, layers=1, hidden=32, ffn_dim=32, bc_hidden=32, baseline_dim=32,
@@ -51,43 +51,66 @@ def first_scene(fh, split: str | None = None) -> h5py.Group:
     return next(scenes[k] for k in sorted(scenes) if split is None or scenes[k].attrs["split"] == split)
 
 
-# ---------------------------------------------------------------------- build resume
-class _StubBackbone:
-    identity = {"arch": "synthetic", "weights": "random"}
+# ---------------------------------------------------------------------- the dataset writer
+class SyntheticSource:
+    """A scene source for the writer: each planned scene of ``cfg`` is a scene of the synthetic
+    dataset of the same split (instant); ``interrupt_at``: Ctrl-C at the n-th scene produced,
+    ``die_before_assembly``: a killed run's half temporary and a SIGKILL-like stop right
+    before the file is assembled."""
 
+    label, noun, config_word = "test-build", "build", "recipe"
 
-def _synthetic_builder(source: Path):
-    """A stand-in for build_scene: copies a synthetic scene of the same split into the part
-    file (what the builder's resume logic sees is the same: one atomic part per scene)."""
-    calls = {"n": 0, "fail_at": None}
+    def __init__(self, synthetic: Path, cfg: BuildConfig, interrupt_at: int | None = None,
+                 die_before_assembly: bool = False):
+        self.synthetic, self.cfg = synthetic, cfg
+        self.interrupt_at, self.die_before_assembly = interrupt_at, die_before_assembly
+        self.produced: list[str] = []
 
-    def fake(task, cfg, parts_dir, device="cpu"):
-        calls["n"] += 1
-        if calls["n"] == calls["fail_at"]:
+    def scene_ids(self) -> list[str]:
+        return [row[0] for row in scene_plan(self.cfg)]
+
+    def recipe_fingerprint(self) -> str:
+        return self.cfg.recipe_fingerprint()
+
+    def config_fingerprint(self) -> str:
+        return self.cfg.fingerprint()
+
+    def prepare(self) -> None:
+        pass
+
+    def worker_init(self, threads: int) -> None:
+        pass
+
+    def scene(self, scene_id: str):
+        from toolkit.offline.writer import SceneData
+
+        if len(self.produced) + 1 == self.interrupt_at:
             raise KeyboardInterrupt
-        part = Path(parts_dir) / f"{task.scene_id}.h5"
-        with h5py.File(source, "r") as src, h5py.File(part.with_suffix(".h5.tmp"), "w") as dst:
-            g = first_scene(src, task.split)
-            dst.require_group(schema.SCENES_GROUP)
-            src.copy(g, dst[schema.SCENES_GROUP], name=task.scene_id)
-        os.replace(part.with_suffix(".h5.tmp"), part)
-        return {"scene_id": task.scene_id, "states": 1, "timing": dict.fromkeys(build_mod.TIMING_KEYS, 0.0)}
+        self.produced.append(scene_id)
+        split = scene_id.rsplit("_", 2)[1]
+        with h5py.File(self.synthetic, "r") as fh:
+            g = first_scene(fh, split)
+            arrays = {name: g[name][()] for name in (*schema.STATE_DATASETS, *schema.PACKED_DATASETS)}
+            names = list(g["state_names"].asstr()[()])
+            episodes = g[schema.EPISODES][()] if schema.EPISODES in g else None
+            attrs = {k: g.attrs[k] for k in ("room_type", "split", "seed", "spec")}
+        return SceneData(scene_id, attrs, arrays, names, episodes)
 
-    return fake, calls
+    def file_attributes(self, feature_shape, appearance_dim: int) -> dict:
+        from toolkit.offline.writer import dataset_attributes
+
+        if self.die_before_assembly:
+            out = self.die_before_assembly
+            (out.parent / f".{out.name}.dead.h5.tmp").write_bytes(b"half a file")
+            raise KeyboardInterrupt
+        return dataset_attributes(image_size=16, feature_shape=feature_shape, appearance_dim=appearance_dim,
+                                  backbone={"arch": "synthetic", "weights": "random"}, noise="{}",
+                                  config=self.cfg.to_dict(), config_fingerprint=self.cfg.fingerprint(),
+                                  recipe_fingerprint=self.cfg.recipe_fingerprint(), generator_version="synthetic-1")
 
 
 FOUR = BuildConfig(preset="four", train_scenes=1, val_scenes=1, test_scenes=0, image_size=32,
                    room_types=("kitchen", "bathroom"))
-
-
-@pytest.fixture
-def fake_builder(synthetic_dataset, monkeypatch):
-    fake, calls = _synthetic_builder(synthetic_dataset)
-    monkeypatch.setattr(build_mod, "build_scene", fake)
-    monkeypatch.setattr(build_mod, "_backbone", lambda cfg, device="cpu": _StubBackbone())
-    real = build_mod.file_attributes  # the synthetic scenes' image size and appearance width
-    monkeypatch.setattr(build_mod, "file_attributes", lambda *a: {**real(*a), "image_size": 16, "appearance_dim": 4})
-    return calls
 
 
 def _scene_ids(path: Path) -> list[str]:
@@ -95,37 +118,59 @@ def _scene_ids(path: Path) -> list[str]:
         return sorted(fh[schema.SCENES_GROUP])
 
 
-def test_resume_after_an_interrupted_assembly_keeps_every_finished_part(fake_builder, tmp_path, monkeypatch):
+def test_resume_after_an_interrupted_assembly_keeps_every_finished_part(synthetic_dataset, tmp_path):
+    from toolkit.offline.writer import write_dataset
+
     out = tmp_path / "four.h5"
     parts = out.with_name(out.name + ".parts")
-    fake_builder["fail_at"] = 3  # Ctrl-C after two rooms
-    with pytest.raises(KeyboardInterrupt):
-        build_dataset(FOUR, out, progress=False)
-    assert len(_scene_ids(out)) == 2
-    fake_builder["fail_at"] = None
-    real_assemble = build_mod.assemble
-
-    def killed(out_path, attrs, sources):  # the final assembly dies, as under SIGKILL
-        (out_path.parent / f".{out_path.name}.dead.h5.tmp").write_bytes(b"half a file")
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(build_mod, "assemble", killed)
-    with pytest.raises(KeyboardInterrupt):
-        build_dataset(FOUR, out, progress=False)
-    assert len(list(parts.glob("*.h5"))) == 4 and len(_scene_ids(out)) == 2
-    monkeypatch.setattr(build_mod, "assemble", real_assemble)
-    summary = build_dataset(FOUR, out, progress=False)
-    assert summary["scenes"] == 4 and len(_scene_ids(out)) == 4  # no finished room lost
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C after two rooms: they are assembled
+        write_dataset(SyntheticSource(synthetic_dataset, FOUR, interrupt_at=3), out, progress=False)
+    assert len(_scene_ids(out)) == 2 and not parts.exists()  # parts go once OUT holds them
+    with pytest.raises(KeyboardInterrupt):  # the next run dies as it assembles, as under SIGKILL
+        write_dataset(SyntheticSource(synthetic_dataset, FOUR, die_before_assembly=out), out, progress=False)
+    assert sorted(p.stem for p in parts.glob("*.h5")) == sorted(set(SyntheticSource(synthetic_dataset, FOUR)
+                                                                    .scene_ids()) - set(_scene_ids(out)))
+    assert len(_scene_ids(out)) == 2 and list(tmp_path.glob(".four.h5.*.h5.tmp"))
+    source = SyntheticSource(synthetic_dataset, FOUR)
+    summary = write_dataset(source, out, progress=False)
+    assert summary["scenes"] == 4 and len(_scene_ids(out)) == 4 and source.produced == []  # no room lost or redone
     assert inspect_file(out)["valid"]
     assert not parts.exists()  # removed only once OUT holds every scene
     assert not list(tmp_path.glob(".four.h5.*")), "the killed run's temporary file is cleaned"
 
 
-def test_parts_stay_until_the_assembled_file_is_verified(fake_builder, tmp_path, monkeypatch):
+def test_parts_stay_until_the_assembled_file_is_verified(synthetic_dataset, tmp_path, monkeypatch):
+    from toolkit.offline import writer
+
     out = tmp_path / "four.h5"
-    monkeypatch.setattr(build_mod, "_holds_all", lambda out, wanted: False)
-    build_dataset(FOUR, out, progress=False)
+    monkeypatch.setattr(writer, "verified_scenes", lambda out, parts: set())
+    writer.write_dataset(SyntheticSource(synthetic_dataset, FOUR), out, progress=False)
     assert len(list(out.with_name("four.h5.parts").glob("*.h5"))) == 4
+
+
+def test_parts_another_command_left_are_never_used_or_deleted(synthetic_dataset, tmp_path, capsys):
+    """A killed run of another recipe left finished parts in OUT.parts: one of a scene this run
+    plans is refused (it was silently used as this recipe's scene), one of another scene is
+    left where it is (a run deleted the whole OUT.parts once OUT held its own scenes)."""
+    from toolkit.offline.writer import write_dataset
+
+    out = tmp_path / "four.h5"
+    other = replace(FOUR, seed=5)
+    with pytest.raises(KeyboardInterrupt):
+        write_dataset(SyntheticSource(synthetic_dataset, other, die_before_assembly=out), out, progress=False)
+    parts = sorted(out.with_name("four.h5.parts").glob("*.h5"))
+    assert len(parts) == 4 and not out.exists()
+    with pytest.raises(CrgnavError, match="finished scene of another recipe"):
+        write_dataset(SyntheticSource(synthetic_dataset, FOUR), out, progress=False)
+    assert sorted(out.with_name("four.h5.parts").glob("*.h5")) == parts
+    bathrooms = replace(FOUR, room_types=("bathroom",), preset="bathrooms")  # plans none of the kitchens
+    kitchens = [p for p in parts if p.stem.startswith("kitchen")]
+    for p in parts:
+        if not p.stem.startswith("kitchen"):
+            p.unlink()
+    write_dataset(SyntheticSource(synthetic_dataset, bathrooms), out, progress=False)
+    assert _scene_ids(out) == ["bathroom_train_00", "bathroom_val_00"]
+    assert sorted(out.with_name("four.h5.parts").glob("*.h5")) == kitchens
 
 
 def test_failed_first_build_leaves_no_empty_parts_folder(tmp_path, capsys):
@@ -135,7 +180,7 @@ def test_failed_first_build_leaves_no_empty_parts_folder(tmp_path, capsys):
     assert not out.with_name("x.h5.parts").exists() and not lock_path(out).exists()
 
 
-def test_build_workers_are_capped(fake_builder, tmp_path, capsys, monkeypatch):
+def test_build_workers_are_capped(tmp_path, capsys):
     assert main(["build-dataset", "--workers", "10000", "--out", str(tmp_path / "o.h5")]) == 2
     one_error_line(capsys, "build-dataset", "--workers")
     _, pool = build_mod._run([object()], FOUR, tmp_path, workers=8)  # one scene: no pool at all
@@ -143,17 +188,68 @@ def test_build_workers_are_capped(fake_builder, tmp_path, capsys, monkeypatch):
 
 
 # ---------------------------------------------------------------------- checksums and values
-def test_every_numeric_dataset_has_a_checksum(synthetic_dataset):
-    seen = []
+def _numeric_datasets(path: Path) -> dict[str, tuple[bool, str | None]]:
+    """(fletcher32, compression) of every numeric dataset of a file."""
+    seen = {}
 
     def visit(name, obj):
         if isinstance(obj, h5py.Dataset) and not name.endswith("state_names"):
-            seen.append(name)
-            assert obj.fletcher32 and obj.compression == "gzip", name
+            seen[name] = (obj.fletcher32, obj.compression)
 
-    with h5py.File(synthetic_dataset, "r") as fh:
+    with h5py.File(path, "r") as fh:
         fh.visititems(visit)
+    return seen
+
+
+def test_every_numeric_dataset_has_a_checksum(synthetic_dataset):
+    seen = _numeric_datasets(synthetic_dataset)
+    assert all(v == (True, "gzip") for v in seen.values()), seen
     assert any(n.endswith("episodes") for n in seen) and any(n.endswith("features") for n in seen)
+
+
+def test_a_version_1_upgrade_keeps_every_checksum(synthetic_dataset, tmp_path):
+    """A version 1 scene's appearance, packed on its way into a version 2 file (merge, --reuse,
+    a resumed build), was written without its fletcher32 checksum."""
+    old = copy_of(synthetic_dataset, tmp_path / "v1.h5")
+    with h5py.File(old, "a") as fh:  # as version 1 wrote it: dense (S, 22, Ca) appearance
+        fh.attrs["schema_version"] = 1
+        del fh.attrs["recipe_fingerprint"]
+        for g in fh[schema.SCENES_GROUP].values():
+            present = g["detections/present"][()]
+            dense = np.zeros((*present.shape, g["detections/appearance"].shape[1]), np.float16)
+            dense[present] = g["detections/appearance"][()]
+            del g["detections/appearance"]
+            schema.create_checked(g["detections"], "appearance", dense)
+    assert all(v == (True, "gzip") for v in _numeric_datasets(old).values())
+    upgraded = tmp_path / "v2.h5"
+    assert main(["merge", str(old), "--out", str(upgraded)]) == 0
+    seen = _numeric_datasets(upgraded)
+    assert all(v == (True, "gzip") for v in seen.values()), {k: v for k, v in seen.items() if v != (True, "gzip")}
+    assert inspect_file(upgraded)["valid"]
+
+
+def test_non_finite_states_are_caught(synthetic_dataset, tmp_path):
+    """Neither inspect nor a load checked that states are finite."""
+    bad = copy_of(synthetic_dataset, tmp_path / "states.h5")
+    with h5py.File(bad, "a") as fh:
+        first_scene(fh, "val")["states"][0, 0] = np.inf
+    info = inspect_file(bad)
+    assert not info["valid"] and any("states holds 1 non-finite values" in p for p in info["problems"])
+    with pytest.raises(CrgnavError, match="non-finite state"):
+        open_dataset(bad, load_observations=False)
+
+
+def test_a_corrupt_chunk_read_on_demand_names_the_file(synthetic_dataset, tmp_path):
+    """With the maps read from the file (CRGNAV_FEATURES=file), a failed checksum was an
+    OSError without the file's name."""
+    bad = copy_of(synthetic_dataset, tmp_path / "flipped.h5")
+    _flip_a_byte(bad, "features")
+    ds = open_dataset(bad, features="file")
+    scene = ds.scenes[0]
+    with pytest.raises(CrgnavError) as err:
+        ds.features[np.arange(scene.offset, scene.stop)]
+    assert str(err.value).startswith(f"{bad}: features of scene {scene.scene_id} is corrupt")
+    assert "\n" not in str(err.value)
 
 
 def _flip_a_byte(path: Path, dataset: str) -> None:
@@ -321,6 +417,156 @@ def test_the_lock_is_held_across_processes(synthetic_dataset, tmp_path):
         holder.wait(timeout=30)
     with output_lock(out):
         pass
+
+
+# ---------------------------------------------------------------------- every writer of a dataset
+@pytest.fixture(scope="module")
+def thor_folder(tmp_path_factory) -> Path:
+    """An AI2-THOR folder of two small scenes (an export of synthetic ones)."""
+    from toolkit.testing import SCENES, write_synthetic_dataset
+
+    root = tmp_path_factory.mktemp("thor")
+    dataset = write_synthetic_dataset(root / "two.h5", scenes=SCENES[:2])
+    assert main(["export-ai2thor", str(dataset), "--out", str(root / "thor"), "--no-progress"]) == 0
+    return root / "thor"
+
+
+def _writer_args(verb: str, out: Path, synthetic_dataset: Path, thor: Path) -> list[str]:
+    return {"build-dataset": ["build-dataset", "--out", str(out), "--no-progress"],
+            "import-ai2thor": ["import-ai2thor", str(thor), "--out", str(out), "--no-progress"],
+            "merge": ["merge", str(synthetic_dataset), "--out", str(out)],
+            "export-ai2thor": ["export-ai2thor", str(synthetic_dataset), "--out", str(out), "--no-progress"]}[verb]
+
+
+@pytest.mark.parametrize("verb", ["build-dataset", "import-ai2thor", "merge"])
+def test_every_writer_holds_the_outputs_lock(verb, synthetic_dataset, thor_folder, tmp_path, capsys):
+    """import-ai2thor and export-ai2thor took no lock: two imports into one --out left one
+    corrupt file reported as written, and an import into a building --out deleted the
+    build's finished parts."""
+    out = tmp_path / ("thor" if verb == "export-ai2thor" else "out.h5")
+    with output_lock(out):  # another writer (of any of these commands) runs
+        assert main(_writer_args(verb, out, synthetic_dataset, thor_folder)) == 2
+        one_error_line(capsys, verb, "is being written by another crgnav process")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written, no parts, no lock left
+
+
+def test_an_import_leaves_the_parts_of_a_killed_build_alone(thor_folder, synthetic_dataset, tmp_path):
+    """A build killed into OUT left finished parts; an import into OUT deleted all of OUT.parts."""
+    out = tmp_path / "o.h5"
+    part = out.with_name("o.h5.parts") / "kitchen_train_00.h5"
+    part.parent.mkdir()
+    with h5py.File(synthetic_dataset, "r") as src, h5py.File(part, "w") as dst:
+        src.copy(first_scene(src, "train"), dst.create_group(schema.SCENES_GROUP), name="kitchen_train_00")
+    before = part.read_bytes()
+    assert main(["import-ai2thor", str(thor_folder), "--out", str(out), "--no-progress"]) == 0
+    assert part.read_bytes() == before and inspect_file(out)["valid"]
+
+
+def test_a_killed_merges_temporary_is_removed_by_the_next(synthetic_dataset, tmp_path):
+    out = tmp_path / "merged.h5"
+    stale = tmp_path / ".merged.h5.k1ll3d.h5.tmp"  # what a SIGKILLed merge leaves
+    stale.write_bytes(bytes(4096))
+    assert main(["merge", str(synthetic_dataset), "--out", str(out)]) == 0
+    assert not stale.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["merged.h5"]
+
+
+def _small_disk(limit: int):
+    """A process that cannot write any file past ``limit`` bytes: the stand-in for a full disk
+    (a write there fails with EFBIG where a full disk gives ENOSPC)."""
+    import resource
+    import signal
+
+    def limit_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails instead of killing
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+    return limit_files
+
+
+def run_toolkit(args: list[str], limit: int | None = None, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "toolkit", *args], env=env, capture_output=True, text=True,
+                          timeout=600, cwd=cwd, preexec_fn=_small_disk(limit) if limit else None)
+
+
+def _one_line(done: subprocess.CompletedProcess, command: str, needle: str) -> None:
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, (done.returncode, done.stderr[-3000:])
+    assert lines[0].startswith(f"toolkit {command}: error:") and needle in lines[0], lines
+
+
+def contents(path: Path) -> dict:
+    """Every attribute and dataset of a file (not the crgnav version), for equality."""
+    out = {}
+    with h5py.File(path, "r") as fh:
+        out["@file"] = {k: str(v) for k, v in fh.attrs.items() if k != "crgnav_version"}
+
+        def visit(name, obj):
+            out[name] = obj[()] if isinstance(obj, h5py.Dataset) else {k: str(v) for k, v in obj.attrs.items()}
+
+        fh.visititems(visit)
+    return out
+
+
+def assert_same_contents(a: Path, b: Path) -> None:
+    ca, cb = contents(a), contents(b)
+    assert ca.keys() == cb.keys()
+    for key, value in ca.items():
+        same = np.array_equal(value, cb[key]) if isinstance(value, np.ndarray) else value == cb[key]
+        assert same, key
+
+
+@pytest.mark.parametrize("share", [0.2, 0.9], ids=["the first scene", "the assembly"])
+def test_an_import_on_a_full_disk_is_one_line_and_resumes(thor_folder, tmp_path, share):
+    """On a full disk the import crashed (exit 139) after pages of h5py messages, with no
+    error line and a temporary left behind. ``share``: the room left, as a share of the
+    dataset's size (each part is 40-60% of it)."""
+    reference = tmp_path / "ref.h5"
+    assert run_toolkit(["import-ai2thor", str(thor_folder), "--out", str(reference), "--no-progress"]).returncode == 0
+    out = tmp_path / "full" / "o.h5"
+    args = ["import-ai2thor", str(thor_folder), "--out", str(out), "--no-progress"]
+    _one_line(run_toolkit(args, int(share * reference.stat().st_size)), "import-ai2thor", "File too large")
+    left = sorted(str(p.relative_to(out.parent)) for p in out.parent.rglob("*"))
+    assert not out.exists() and all(p.startswith("o.h5.parts/") and p.endswith(".h5") for p in left[1:]), left
+    done = run_toolkit(args)  # space freed: the rerun finishes
+    assert done.returncode == 0 and "wrote" in done.stdout, done.stderr
+    assert_same_contents(reference, out)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["o.h5"]
+
+
+def test_a_merge_on_a_full_disk_is_one_line_and_reruns(synthetic_dataset, tmp_path):
+    out = tmp_path / "merged.h5"
+    _one_line(run_toolkit(["merge", str(synthetic_dataset), "--out", str(out)], 200_000), "merge",
+              f"{out}: File too large; nothing partial was kept")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    assert run_toolkit(["merge", str(synthetic_dataset), "--out", str(out)]).returncode == 0
+    assert_same_contents(synthetic_dataset, out)
+
+
+@pytest.mark.slow  # renders two rooms
+def test_a_build_on_a_full_disk_is_one_line_and_resumes(tmp_path):
+    """A build on a full disk printed the HDF5 message's two lines."""
+    recipe = tmp_path / "two.json"
+    recipe.write_text(json.dumps({"train_scenes": 1, "val_scenes": 1, "test_scenes": 0, "image_size": 32,
+                                  "size_scale": 0.5, "episodes_per_scene": 4, "room_types": ["bathroom"]}))
+    out = tmp_path / "full" / "b.h5"
+    args = ["build-dataset", "--preset", str(recipe), "--out", str(out), "--workers", "1", "--no-progress"]
+    _one_line(run_toolkit(args, 64_000), "build-dataset", "File too large; nothing partial was kept")
+    assert not out.exists() and not list(out.parent.rglob("*.tmp"))
+    done = run_toolkit(args)
+    assert done.returncode == 0, done.stderr
+    assert inspect_file(out)["valid"] and sorted(p.name for p in out.parent.iterdir()) == ["b.h5"]
+
+
+def test_an_os_error_of_many_lines_is_one(capsys, monkeypatch):
+    """HDF5's messages hold a newline ("time = ...\n, filename = ..."): merge and build-dataset
+    printed two lines on a full disk."""
+    import toolkit.offline.inspect as inspect_mod
+
+    message = "Driver write request failed (file write failed: time = Thu Dec 17 2026\n, filename = 'x.h5')"
+    monkeypatch.setattr(inspect_mod, "inspect_file", lambda *a, **k: (_ for _ in ()).throw(OSError(28, message)))
+    assert main(["inspect", "x.h5"]) == 2
+    one_error_line(capsys, "inspect", "time = Thu Dec 17 2026 , filename = 'x.h5'")
 
 
 # ---------------------------------------------------------------------- checkpoints

@@ -96,9 +96,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def os_error_line(exc: OSError) -> str:
-    """``PATH: reason`` for an OSError (disk full, permission denied, a folder given as a file)."""
+    """``PATH: reason`` for an OSError (disk full, permission denied, a folder given as a file),
+    on one line: HDF5's messages span lines."""
     text = str(exc).strip()
-    reason = exc.strerror or (text.splitlines()[0][:200] if text else type(exc).__name__)
+    reason = exc.strerror or text or type(exc).__name__
+    reason = " ".join(str(reason).split())[:300]
     return f"{exc.filename}: {reason}" if exc.filename is not None else reason
 
 

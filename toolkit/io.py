@@ -1,8 +1,16 @@
-"""Atomic file writes: a reader never sees half a file, a crash never loses the old one."""
+"""Atomic file writes: a reader never sees half a file, a crash never loses the old one.
+
+HDF5 files are written through :func:`atomic_hdf5`: HDF5 writes into a Python file object
+that records the first failed write (a full disk, a quota) instead of handing it to the HDF5
+library, so a failed write ends in one ``OSError`` naming the file, never in an HDF5 error
+stack, a file HDF5 cannot close, or a crash when h5py frees its objects.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import io
 import json
 import os
 import tempfile
@@ -11,6 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.errors import CrgnavError
+
+# errors of a write that more space would fix: a full disk, a quota, a file size limit
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 def ensure_writable_dir(path: Path) -> None:
@@ -53,6 +64,98 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+class _RecordingFile(io.RawIOBase):
+    """A file opened for HDF5's file-object driver that keeps the first failed write.
+
+    A write that fails (``ENOSPC``, ``EDQUOT``, ``EIO``, ...) is recorded and reported to HDF5
+    as done, and nothing more is written: the library never sees an error it cannot recover
+    from, and :func:`atomic_hdf5` raises the recorded one once HDF5 has closed the file.
+    """
+
+    def __init__(self, path: Path):
+        super().__init__()
+        self._file = open(path, "w+b", buffering=0)  # noqa: SIM115 -- closed in close()
+        self.error: OSError | None = None
+
+    def readable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def readinto(self, buffer) -> int:
+        return self._file.readinto(buffer)
+
+    def write(self, data) -> int:
+        size = memoryview(data).nbytes
+        if self.error is None:
+            try:
+                view = memoryview(data)
+                while len(view):  # a raw write may write less than asked
+                    view = view[self._file.write(view):]
+            except OSError as exc:
+                self.error = exc
+        return size
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        return self._file.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._file.tell()
+
+    def truncate(self, size: int | None = None) -> int:
+        if self.error is None:
+            try:
+                return self._file.truncate(size)
+            except OSError as exc:
+                self.error = exc
+        return self._file.tell() if size is None else size
+
+    def flush(self) -> None:
+        pass  # unbuffered
+
+    def close(self) -> None:
+        if not self.closed:
+            self._file.close()
+        super().close()
+
+
+@contextlib.contextmanager
+def atomic_hdf5(path: str | os.PathLike, suffix: str = ".h5.tmp") -> Iterator[Any]:
+    """Yield an ``h5py.File`` open for writing on a temporary next to ``path``; rename it over
+    ``path`` once it is closed and every byte of it was written.
+
+    A failed write (a full disk) raises ``OSError`` with the errno of the failure and
+    ``filename`` = ``path``; the temporary is removed and ``path`` is left as it was.
+    """
+    import h5py
+
+    path = Path(path)
+    with atomic_path(path, suffix=suffix) as tmp:
+        raw = _RecordingFile(tmp)
+        fh = None
+        try:
+            fh = h5py.File(raw, "w")
+            yield fh
+            fh.close()
+            fh = None
+        except Exception:
+            if raw.error is None:
+                raise
+            # what HDF5 or the caller saw after a failed write follows from it: report the cause
+        finally:
+            if fh is not None:
+                with contextlib.suppress(Exception):
+                    fh.close()
+            raw.close()
+        if raw.error is not None:
+            exc = raw.error
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:

@@ -63,9 +63,15 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
     stale = _owner(fd)
     if stale:
         print(f"note: took over the stale lock {path} ({stale}, no longer running)", file=sys.stderr)
-    os.ftruncate(fd, 0)
-    os.lseek(fd, 0, os.SEEK_SET)
-    os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
+    try:
+        os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
+    except OSError as exc:  # the owner line cannot be written (a full disk): give the lock up
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        os.close(fd)
+        raise CrgnavError(f"cannot write the lock file {path}: {exc.strerror}") from None
     try:
         yield path
     finally:

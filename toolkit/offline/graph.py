@@ -77,6 +77,22 @@ def episode_starts(states: np.ndarray, distance: np.ndarray) -> np.ndarray:
     return np.flatnonzero((states[:, 3] == 0) & (distance > 1))
 
 
+def sample_episodes(states: np.ndarray, goal: np.ndarray, dist: np.ndarray, count: int, seed) -> np.ndarray:
+    """Fixed evaluation episodes: a reachable target of the scene, a start by
+    :func:`episode_starts`. Rows: start (local id), target, L_opt."""
+    rng = np.random.default_rng(seed)
+    targets = np.flatnonzero(goal.any(axis=0))
+    rows = []
+    for _ in range(count):
+        target = int(rng.choice(targets))
+        starts = episode_starts(states, dist[:, target])
+        if len(starts) == 0:
+            continue
+        start = int(rng.choice(starts))
+        rows.append((start, target, int(dist[start, target])))
+    return np.array(rows, dtype=np.int32).reshape(-1, 3)
+
+
 def names(states: np.ndarray) -> list[str]:
     return [state_name(float(x), float(z), int(r), int(h)) for x, z, r, h in states]
 

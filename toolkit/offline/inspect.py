@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,13 +23,59 @@ from toolkit.offline import schema
 MAX_PROBLEMS_PER_SCENE = 5
 
 
+@dataclass(frozen=True)
+class SceneChecks:
+    """What the checks of one scene need from the file attributes."""
+
+    dims: dict  # C, h, w, Ca, H, W; empty when the attributes that give them are broken
+    goal_pixels: float  # min_target_pixel_fraction * image_size ** 2
+    success_distance: float
+    version: int
+    sampled: bool  # episodes drawn by crgnav's rule (horizon 0, not at a goal)
+
+    @classmethod
+    def of(cls, attrs: dict, broken: set[str] = frozenset()) -> SceneChecks:
+        dims = schema.file_dims(attrs) if not {"feature_shape", "image_size", "appearance_dim"} & broken else {}
+        usable = {k: attrs[k] for k in ("min_target_pixel_fraction", "image_size", "success_distance")
+                  if k in attrs and k not in broken}
+        thr = float(usable.get("min_target_pixel_fraction", 0)) * float(usable.get("image_size", 0)) ** 2
+        # crgnav draws its episodes by one rule (horizon 0, not at a goal); an AI2-THOR import
+        # carries the source's fixed episodes, about half of which start at horizon 30
+        sampled = '"source": "ai2thor"' not in str(attrs.get("build_config", ""))
+        return cls(dims, thr, float(usable.get("success_distance", 1.5)), int(attrs.get("schema_version", -1)), sampled)
+
+
+def check_scene(scene_id: str, g, checks: SceneChecks, quick: bool = False) -> tuple[dict | None, list[str]]:
+    """(summary row, problems) of one complete scene: an h5py scene group, or a scene in
+    memory (:class:`ArrayGroup`)."""
+    from toolkit.offline.graph import bfs_distances
+    from toolkit.offline.validate import scene_value_problems
+
+    p: list[str] = []
+    try:
+        row = _check_scene(scene_id, g, checks.dims, checks.goal_pixels, checks.success_distance, bfs_distances, p,
+                           checks.version, checks.sampled)
+        p += scene_value_problems(scene_id, g, quick)
+    except (OSError, KeyError, ValueError) as exc:
+        p.append(f"{scene_id}: unreadable ({str(exc).splitlines()[0][:100]})")
+        row = None
+    return row, p
+
+
+class ArrayGroup(dict):
+    """A scene in memory, by schema name, read like an h5py scene group by :func:`check_scene`."""
+
+    def __init__(self, arrays: dict, attrs: dict):
+        super().__init__(arrays)
+        self.attrs = attrs
+
+
 def inspect_file(path: str | Path, quick: bool = False) -> dict:
     """Summary + validation of a file; raises CrgnavError when it is not a crgnav dataset.
 
     ``quick`` skips reading the features, appearance and images."""
     from toolkit.offline.dataset import check_file, read_attrs
-    from toolkit.offline.graph import bfs_distances
-    from toolkit.offline.validate import file_attr_problems, scene_value_problems
+    from toolkit.offline.validate import file_attr_problems
 
     problems: list[str] = []
     with check_file(path) as fh:
@@ -40,28 +87,15 @@ def inspect_file(path: str | Path, quick: bool = False) -> dict:
         unparsed = [q for q in file_attr_problems(attrs) if "missing" not in q]
         problems += unparsed
         broken = set(missing) | {a for a in attrs if any(f"{a!r}" in q for q in unparsed)}
-        dims = schema.file_dims(attrs) if not {"feature_shape", "image_size", "appearance_dim"} & broken else {}
-        usable = {k: attrs[k] for k in ("min_target_pixel_fraction", "image_size", "success_distance")
-                  if k in attrs and k not in broken}
-        thr = float(usable.get("min_target_pixel_fraction", 0)) * float(usable.get("image_size", 0)) ** 2
-        success_distance = float(usable.get("success_distance", 1.5))
-        # crgnav draws its episodes by one rule (horizon 0, not at a goal); an AI2-THOR import
-        # carries the source's fixed episodes, about half of which start at horizon 30
-        sampled = '"source": "ai2thor"' not in str(attrs.get("build_config", ""))
+        checks = SceneChecks.of(attrs, broken)
         group = fh.get(schema.SCENES_GROUP)
         scene_rows = []
         for scene_id in sorted(group or []):
             g = group[scene_id]
-            p: list[str] = []
             if not g.attrs.get(schema.COMPLETE_ATTR, False):
                 problems.append(f"{scene_id}: incomplete scene (ignored by readers)")
                 continue
-            try:
-                row = _check_scene(scene_id, g, dims, thr, success_distance, bfs_distances, p, version, sampled)
-                p += scene_value_problems(scene_id, g, quick)
-            except (OSError, KeyError, ValueError) as exc:
-                p.append(f"{scene_id}: unreadable ({str(exc).splitlines()[0][:100]})")
-                row = None
+            row, p = check_scene(scene_id, g, checks, quick)
             problems += p[:MAX_PROBLEMS_PER_SCENE]
             if len(p) > MAX_PROBLEMS_PER_SCENE:
                 problems.append(f"{scene_id}: {len(p) - MAX_PROBLEMS_PER_SCENE} more problems")

@@ -1,7 +1,9 @@
 """``toolkit merge``: combine files of one recipe (``--shard K/N`` shards, or builds with other scene counts) into one.
 
 Every input is validated as ``toolkit inspect`` does (a full read, checksums verified) before
-anything is written, and ``--out`` is checked and locked first.
+anything is written. ``--out`` is written like every dataset (:mod:`toolkit.offline.writer`):
+checked and locked first, a killed merge's temporary removed, assembled into a temporary
+file renamed over ``OUT``.
 """
 
 from __future__ import annotations
@@ -18,17 +20,15 @@ from toolkit.offline import schema
 def merge(inputs: list[Path], out: Path, quick: bool = False) -> int:
     """Merge files of one recipe (shards, or builds with other scene counts) into ``out``
     (atomically); returns the number of scenes."""
-    from toolkit.io import check_output_file
-    from toolkit.locking import output_lock
-    from toolkit.offline.build import assemble, recipe_of
+    from toolkit.io import NO_SPACE
     from toolkit.offline.dataset import check_file, complete_scene_ids, read_attrs
     from toolkit.offline.inspect import inspect_file
+    from toolkit.offline.writer import assemble, held_output, no_space_line, recipe_of
 
     out = Path(out)
     if out.resolve() in {Path(p).resolve() for p in inputs}:
         raise CrgnavError("--out must not be one of the inputs")
-    check_output_file(out)
-    with output_lock(out):
+    with held_output(out):
         attrs = None
         configs = set()
         sources: dict[str, Path] = {}
@@ -50,7 +50,12 @@ def merge(inputs: list[Path], out: Path, quick: bool = False) -> int:
         if len(configs) > 1:
             attrs.update(counts_attributes(attrs, sorted(sources)))
         attrs.update(recipe_fingerprint=recipe_of(attrs), schema_version=schema.SCHEMA_VERSION)
-        assemble(out, attrs, [(p, sid) for sid, p in sources.items()])
+        try:
+            assemble(out, attrs, [(p, sid) for sid, p in sources.items()])
+        except OSError as exc:
+            if exc.errno not in NO_SPACE:
+                raise
+            raise CrgnavError(no_space_line(exc, out)) from None
     return len(sources)
 
 

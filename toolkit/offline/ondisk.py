@@ -25,6 +25,8 @@ from collections import OrderedDict
 import h5py
 import numpy as np
 
+from toolkit.errors import CrgnavError
+
 CHUNK_CACHE_BYTES = 64 * 1024
 RECENT_BYTES = 8 * 1024 * 1024
 RUN_GAP = 2  # rows this close are read in one slice (the rows between come along)
@@ -105,7 +107,12 @@ class FileRows:
             starts = np.concatenate([[0], np.flatnonzero(np.diff(local) > RUN_GAP) + 1])
             for a, b in zip(starts, [*starts[1:], len(local)], strict=True):
                 first, last = int(local[a]), int(local[b - 1])
-                block = datasets[i][first : last + 1]
+                try:
+                    block = datasets[i][first : last + 1]
+                except OSError as exc:  # a failed checksum, a truncated chunk
+                    raise CrgnavError(f"{self.path}: {self.name} of scene {self.scene_ids[i]} is corrupt "
+                                      f"({' '.join(str(exc).split())[:100]}); toolkit inspect lists every "
+                                      "problem") from None
                 out[where[a:b]] = block[local[a:b] - first]
         return out
 

@@ -123,6 +123,23 @@ def create_checked(group: h5py.Group, name: str, array: np.ndarray, compression:
                                 compression=compression, shuffle=True, fletcher32=True)
 
 
+def stored_arrays(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``arrays`` as :func:`write_scene` stores them: each at its schema dtype, a packed
+    dataset that comes dense, (S, 22, Ca) with zero rows where absent, packed. A value the
+    dtype cannot hold becomes inf here, as in the file: check these, not the inputs."""
+    known = {**STATE_DATASETS, **OPTIONAL_STATE_DATASETS, **PACKED_DATASETS}
+    out = {}
+    for name, array in arrays.items():
+        if name not in known:
+            raise KeyError(f"{name} is not part of the schema")
+        dtype, template = known[name]
+        if name in PACKED_DATASETS and np.ndim(array) == len(template) + 2:
+            array = pack(array, arrays[PACKED_BY])
+        with np.errstate(over="ignore", invalid="ignore"):
+            out[name] = np.asarray(array, dtype=dtype)
+    return out
+
+
 def write_scene(
     root: h5py.Group,
     scene_id: str,
@@ -143,14 +160,8 @@ def write_scene(
     group = root.require_group(SCENES_GROUP).create_group(scene_id)
     for key, value in attrs.items():
         group.attrs[key] = value
-    known = {**STATE_DATASETS, **OPTIONAL_STATE_DATASETS, **PACKED_DATASETS}
-    for name, array in arrays.items():
-        if name not in known:
-            raise KeyError(f"{name} is not part of the schema")
-        dtype, template = known[name]
-        if name in PACKED_DATASETS and np.ndim(array) == len(template) + 2:
-            array = pack(array, arrays[PACKED_BY])
-        create_checked(group, name, np.asarray(array, dtype=dtype), compression)
+    for name, array in stored_arrays(arrays).items():
+        create_checked(group, name, array, compression)
     group.create_dataset(
         "state_names", data=np.array(state_names, dtype=object), dtype=h5py.string_dtype("utf-8")
     )

@@ -34,8 +34,9 @@ _ATTR_PARSERS = {
     "min_target_pixel_fraction": float,
 }
 
-# observation datasets: name -> (lowest, highest) allowed value (None: unbounded); all finite
+# datasets of values: name -> (lowest, highest) allowed value (None: unbounded); all finite
 _RANGES: dict[str, tuple[float | None, float | None]] = {
+    "states": (None, None),  # positions (m) and angles: a non-finite one is no pose
     "features": (None, None),
     "detections/appearance": (None, None),
     "detections/boxes": (0.0, 1.0),
@@ -126,6 +127,10 @@ def check_loaded(ds) -> None:
         t = ds.transitions[s.offset : s.stop]
         if t.size and (t.min() < s.offset or t.max() >= s.stop):
             raise CrgnavError(f"{path}: scene {s.scene_id} has transitions to states outside the scene")
+    state = _first_non_finite_state(ds.states)
+    if state is not None:
+        raise CrgnavError(f"{path}: scene {ds.scenes[int(ds.scene_of_state[state])].scene_id} has a non-finite "
+                          f"state (position or angle); the file is corrupt (toolkit inspect lists every problem)")
     if ds.distance.size and ds.distance.min() < -1:
         raise CrgnavError(f"{path}: distance holds values below -1")
     for split, ep in ds.episodes.items():

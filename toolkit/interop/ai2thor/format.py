@@ -11,6 +11,7 @@ docs/ai2thor.md describes the mapping to crgnav's dataset field by field.
 from __future__ import annotations
 
 import codecs
+import math
 import pickle
 from pathlib import Path
 from typing import Any
@@ -106,16 +107,22 @@ def state_key(x: float, z: float, rotation: int, horizon: int) -> str:
 
 
 def parse_state_key(key: str) -> tuple[float, float, int, int]:
-    """(x, z, rotation, horizon) of a key; ValueError unless it is on crgnav's pose grid."""
+    """(x, z, rotation, horizon) of a key, positions rounded to the key's 2 decimals;
+    ValueError unless it is a finite pose on crgnav's grid of rotations and horizons."""
     parts = key.split("|")
     if len(parts) != 4:
         raise ValueError(f"state key {key!r} is not x|z|rotation|horizon")
-    x, z, r, h = (float(p) for p in parts)
+    try:
+        x, z, r, h = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"state key {key!r} is not x|z|rotation|horizon of numbers") from None
+    if not all(math.isfinite(v) for v in (x, z, r, h)):
+        raise ValueError(f"state key {key!r} holds a value that is not a finite number")
     rotation, horizon = round(r), round(h)
     if rotation not in ROTATIONS or horizon not in HORIZONS:
         raise ValueError(f"state key {key!r} has rotation {rotation} / horizon {horizon}; "
                          f"crgnav's poses are rotations {ROTATIONS[0]}..{ROTATIONS[-1]} step 45 and horizons 0, 30")
-    return round(x, 2), round(z, 2), rotation, horizon
+    return round(x, 2) + 0.0, round(z, 2) + 0.0, rotation, horizon  # + 0.0: no -0.00 beside 0.00
 
 
 # MoveAhead's step per rotation in the reference get_next_state: 0 -> +z, 90 -> +x, diagonals both.

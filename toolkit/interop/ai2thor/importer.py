@@ -8,16 +8,20 @@ become the observations. Room type and split come from the FloorPlan number. The
 episodes come from ``test_val_split`` pickles when given (read by the restricted
 unpickler); val/test scenes that get none are given episodes by crgnav's own rule.
 
-Resumable like ``build-dataset``: each scene is written to ``OUT.parts/ID.h5`` (atomically)
-through :func:`toolkit.offline.schema.write_scene`, and ``OUT`` is assembled from the parts.
+Every field of every file is checked for presence and type, and every scene's arrays are
+checked after their conversion to the dataset's dtypes with ``toolkit inspect``'s checks,
+before anything of the scene is written: a bad input is one error line naming the scene and
+the file. :class:`ImportSource` is the folder-reading scene source of the dataset writer
+(:mod:`toolkit.offline.writer`), which writes the file as it writes a build's: one writer per
+``OUT``, each scene an atomic part ``OUT.parts/ID.h5``, resumable, parts removed only once
+``OUT`` is verified to hold them.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
-import time
+import math
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,11 +39,9 @@ from toolkit.constants import (
 )
 from toolkit.errors import CrgnavError
 from toolkit.interop.ai2thor import format as F
+from toolkit.offline.writer import SceneData
 
 BACKBONES = ("ai2thor", "imagenet")
-# File attributes an exported crgnav dataset carries in crgnav.json and an import restores.
-RESTORED_ATTRS = ("image_size", "camera_fov", "camera_height", "agent_radius", "success_distance",
-                  "min_target_pixel_fraction", "backbone", "noise")
 
 
 @dataclass(frozen=True)
@@ -105,26 +107,32 @@ def read_graph(folder: Path, scene: str) -> tuple[list[str], dict[str, set[str]]
 
 
 def _ordered_states(keys: list[str], grid, scene: str) -> list[tuple[str, tuple[float, float, int, int]]]:
-    """(key, pose) of every node: grid.json's position order, then rotation, then horizon."""
+    """(key, pose) of every node: grid.json's position order, then rotation, then horizon.
+    Two keys of one pose (``1.001|...`` beside ``1.00|...``) are refused."""
     poses = {}
+    by_name: dict[str, str] = {}
     for key in keys:
         try:
             poses[key] = F.parse_state_key(key)
         except ValueError as exc:
             raise CrgnavError(f"{scene}: {F.GRAPH}: {exc}") from None
+        name = F.state_key(*poses[key])
+        if name in by_name:
+            raise CrgnavError(f"{scene}: {F.GRAPH}: state keys {by_name[name]!r} and {key!r} are one pose ({name})")
+        by_name[name] = key
     if not isinstance(grid, list) or not all(isinstance(p, dict) and "x" in p and "z" in p for p in grid):
         raise CrgnavError(f"{scene}: {F.GRID} is not a list of {{x, y, z}} positions")
-    order: dict[tuple[str, str], int] = {}
+    order: dict[tuple[float, float], int] = {}
     for p in grid:
         try:
-            order.setdefault((f"{float(p['x']):0.2f}", f"{float(p['z']):0.2f}"), len(order))
+            order.setdefault((round(float(p["x"]), 2) + 0.0, round(float(p["z"]), 2) + 0.0), len(order))
         except (TypeError, ValueError):
             raise CrgnavError(f"{scene}: {F.GRID} has a position that is not numeric: {p}") from None
     for key in keys:  # graph positions the grid does not list go last, in graph order
-        order.setdefault(tuple(key.split("|")[:2]), len(order))
+        order.setdefault(poses[key][:2], len(order))
     r_index = {r: i for i, r in enumerate(ROTATIONS)}
     h_index = {h: i for i, h in enumerate(HORIZONS)}
-    ranked = sorted(keys, key=lambda k: (order[tuple(k.split("|")[:2])], r_index[poses[k][2]], h_index[poses[k][3]]))
+    ranked = sorted(keys, key=lambda k: (order[poses[k][:2]], r_index[poses[k][2]], h_index[poses[k][3]]))
     return [(k, poses[k]) for k in ranked]
 
 
@@ -143,8 +151,9 @@ def _visibility(folder: Path, scene: str) -> tuple[dict[str, list[str]], str]:
     except ValueError:
         raw = False
     if not raw:
-        if not all(isinstance(v, list) for v in data.values()):
-            raise CrgnavError(f"{scene}: {path.name} must map objectIds to lists of state keys")
+        for oid, where in data.items():
+            if not isinstance(where, list) or not all(isinstance(k, str) for k in where):
+                raise CrgnavError(f"{scene}: {path.name}: {oid!r} must map to a list of state keys (strings)")
         return data, path.name
     visible: dict[str, list[str]] = {}
     try:
@@ -167,12 +176,36 @@ def _open_h5(path: Path, scene: str):
 
 
 def _per_key(fh, key: str, scene: str, name: str) -> np.ndarray:
-    if key not in fh:
+    """The array of state ``key`` in an open per-state file, as float64: a non-empty dataset
+    of real numbers, all finite."""
+    import h5py
+
+    item = fh.get(key)
+    if item is None:
         raise CrgnavError(f"{scene}: {name} has no entry for state {key}")
-    value = np.asarray(fh[key][()])
+    if not isinstance(item, h5py.Dataset):
+        raise CrgnavError(f"{scene}: {name} entry {key} is a group, not an array")
+    if item.dtype.kind not in "biuf":
+        raise CrgnavError(f"{scene}: {name} entry {key} holds {item.dtype} values, not real numbers")
+    if item.size == 0:
+        raise CrgnavError(f"{scene}: {name} entry {key} is empty (shape {item.shape})")
+    try:
+        value = np.asarray(item[()], dtype=np.float64)
+    except OSError as exc:
+        raise CrgnavError(f"{scene}: {name} entry {key} is unreadable ({str(exc).splitlines()[0][:80]})") from None
     if not np.isfinite(value).all():
         raise CrgnavError(f"{scene}: {name} holds a non-finite value for state {key}")
     return value
+
+
+def _stored(value: np.ndarray, dtype, scene: str, name: str, key: str, what: str) -> np.ndarray:
+    """``value`` at the dataset's ``dtype``; a value it cannot hold (beyond float16's 65504) is refused."""
+    with np.errstate(over="ignore"):
+        out = np.asarray(value, dtype=dtype)
+    if not np.isfinite(out).all():
+        raise CrgnavError(f"{scene}: {name} entry {key}: {what} holds values beyond the dataset's "
+                          f"{np.dtype(dtype).name} (largest {float(np.finfo(dtype).max):g})")
+    return out
 
 
 def read_features(folder: Path, keys: list[str], scene: str) -> np.ndarray:
@@ -191,17 +224,19 @@ def read_features(folder: Path, keys: list[str], scene: str) -> np.ndarray:
                                   f"{'(C, h, w) or (1, C, h, w)' if out is None else out.shape[1:]}")
             if out is None:
                 out = np.zeros((len(keys), *value.shape), np.float16)
-            out[i] = value
+            out[i] = _stored(value, np.float16, scene, F.FEATURES, key, "the feature map")
     return out
 
 
 def read_detections(folder: Path, keys: list[str], scene: str, frame_size: float,
-                    depth_column: bool) -> dict[str, np.ndarray]:
-    """Per-category detections (boxes in [0, 1], confidence, depth, present, appearance).
+                    depth_column: bool) -> tuple[dict[str, np.ndarray], str]:
+    """Per-category detections (boxes in [0, 1], confidence, depth, present, appearance), and
+    the file they came from.
 
     DETR rows: the top-scoring row of each label 1..22 with a positive score (as the
     reference agents keep them). Faster R-CNN: one row per category, present where the
     score is positive. ``depth_column``: a crgnav export's DETR column 258 is the box depth.
+    A score above 1 or a box depth below 0 is refused.
     """
     detr = folder / F.DETR
     frcnn = _first(folder, F.FASTER_RCNN)
@@ -233,53 +268,53 @@ def read_detections(folder: Path, keys: list[str], scene: str, frame_size: float
                     present[i, c] = True
                     conf[i, c] = row[F.DETR_SCORE]
                     boxes[i, c] = row[F.DETR_BOX] / frame_size
-                    appearance[i, c] = row[F.DETR_FEATURE]
+                    appearance[i, c] = _stored(row[F.DETR_FEATURE], np.float16, scene, path.name, key, "the appearance")
                     if depth_column:
-                        depth[i, c] = row[F.DETR_DEPTH]
+                        depth[i, c] = _stored(row[F.DETR_DEPTH], np.float32, scene, path.name, key, "the box depth")
             else:
                 hit = rows[:, F.FRCNN_SCORE] > 0
                 present[i] = hit
                 conf[i] = np.where(hit, rows[:, F.FRCNN_SCORE], 0)
                 boxes[i] = np.where(hit[:, None], rows[:, F.FRCNN_BOX] / frame_size, 0)
-                appearance[i] = np.where(hit[:, None], rows[:, F.FRCNN_FEATURE], 0)
+                appearance[i] = _stored(np.where(hit[:, None], rows[:, F.FRCNN_FEATURE], 0), np.float16, scene,
+                                        path.name, key, "the appearance")
+            if conf[i].max() > 1:
+                raise CrgnavError(f"{scene}: {path.name} entry {key}: a detection score of {conf[i].max():g} "
+                                  "is outside [0, 1]")
+            if depth[i].min() < 0:
+                raise CrgnavError(f"{scene}: {path.name} entry {key}: a box depth of {depth[i].min():g} is below 0")
     boxes = np.clip(boxes, 0.0, 1.0)
     lo, hi = np.minimum(boxes[..., :2], boxes[..., 2:]), np.maximum(boxes[..., :2], boxes[..., 2:])
     boxes = np.concatenate([lo, hi], axis=-1)
     return {"detections/boxes": boxes, "detections/confidence": conf, "detections/depth": depth,
-            "detections/present": present, "detections/appearance": appearance}
+            "detections/present": present, "detections/appearance": appearance}, path.name
 
 
 # ---------------------------------------------------------------------- one scene
-@dataclass
-class SceneData:
-    scene_id: str
-    attrs: dict
-    arrays: dict
-    names: list[str]
-    episodes: np.ndarray | None
-    report: Counter
-
-
 def read_scene(folder: Path, number: int, fixed: list[dict] | None, cfg: ImportConfig,
-               export_info: dict | None) -> SceneData:
-    """One scene folder as crgnav arrays; ``fixed``: its episodes from the pickles, or None."""
-    from toolkit.offline.build import sample_episodes
-    from toolkit.offline.graph import goal_distances, scene_graph
+               export_info: dict | None, scene_id: str | None = None) -> SceneData:
+    """One scene folder as crgnav arrays; ``fixed``: its episodes from the pickles, or None.
+    ``info["report"]`` counts what became of the fixed episodes, ``info["files"]`` names the
+    file each array came from."""
+    from toolkit.offline.graph import goal_distances, sample_episodes, scene_graph
 
     scene = folder.name
     keys, succ = read_graph(folder, scene)
     grid = _read_json(folder, F.GRID, scene)
     ordered = _ordered_states(keys, grid, scene)
     keys = [k for k, _ in ordered]
-    index = {k: i for i, k in enumerate(keys)}
+    names = [F.state_key(*pose) for _, pose in ordered]  # the keys as the dataset writes them
+    index = {k: i for i, k in enumerate(keys)}  # the files' own keys
+    by_name = {k: i for i, k in enumerate(names)}
     s = len(keys)
     states = np.array([pose for _, pose in ordered], np.float32).reshape(s, 4)
     transitions = np.repeat(np.arange(s, dtype=np.int32)[:, None], NUM_MOVEMENT_ACTIONS, axis=1)
     for i, (key, (x, z, r, h)) in enumerate(ordered):
         for a in range(NUM_MOVEMENT_ACTIONS):
             nxt = F.next_key(x, z, r, h, a)
-            if nxt is not None and nxt in succ[key] and nxt in index:
-                transitions[i, a] = index[nxt]
+            j = by_name.get(nxt) if nxt is not None else None
+            if j is not None and keys[j] in succ[key]:
+                transitions[i, a] = j
 
     visible, vis_name = _visibility(folder, scene)
     goal = np.zeros((s, NUM_CATEGORIES), bool)
@@ -293,17 +328,17 @@ def read_scene(folder: Path, number: int, fixed: list[dict] | None, cfg: ImportC
         objects.append({"object_id": oid, "category": F.object_type(oid), "position": _oid_position(oid)})
     distance = goal_distances(scene_graph(states, transitions), goal)
 
-    crgnav_scene = None
-    if (folder / F.CRGNAV_SCENE).is_file():
-        crgnav_scene = _read_json(folder, F.CRGNAV_SCENE, scene)
+    crgnav_scene = read_crgnav_scene(folder)
     arrays = {"states": states, "transitions": transitions, "goal": goal, "distance": distance,
               "features": read_features(folder, keys, scene)}
-    arrays.update(read_detections(folder, keys, scene, float(F.FRAME_SIZE), depth_column=export_info is not None))
+    detections, det_name = read_detections(folder, keys, scene, float(F.FRAME_SIZE),
+                                           depth_column=export_info is not None)
+    arrays.update(detections)
     if export_info is not None:  # a crgnav export: its appearance width before the DETR padding
-        arrays["detections/appearance"] = arrays["detections/appearance"][..., : int(export_info["appearance_dim"])]
+        arrays["detections/appearance"] = arrays["detections/appearance"][..., : export_info["appearance_dim"]]
     # The source records only that an object is visible within 1.5 m: the weakest values that
     # pass crgnav's success test stand for pixels and distance at goal states.
-    size = int(export_info["attrs"]["image_size"]) if export_info else cfg.image_size
+    size = export_info["attrs"]["image_size"] if export_info else cfg.image_size
     arrays["visibility/pixels"] = np.where(goal, int(np.ceil(MIN_TARGET_PIXEL_FRACTION * size * size)), 0).astype(np.int32)
     arrays["visibility/distance"] = np.where(goal, SUCCESS_DISTANCE, np.inf).astype(np.float32)
 
@@ -314,7 +349,7 @@ def read_scene(folder: Path, number: int, fixed: list[dict] | None, cfg: ImportC
         rows = []
         for ep in fixed or ():
             c = CATEGORY_INDEX.get(ep["goal_object_type"])
-            start = index.get(_canonical_key(ep["state"]))
+            start = by_name.get(_canonical_key(ep["state"]))
             if c is None:
                 report["unknown target category"] += 1
             elif start is None:
@@ -334,10 +369,13 @@ def read_scene(folder: Path, number: int, fixed: list[dict] | None, cfg: ImportC
 
     spec = {"source": "ai2thor", "scene": scene, "visibility": vis_name, "objects": objects}
     attrs = {"room_type": room_type, "split": split, "seed": number, "spec": json.dumps(spec)}
-    scene_id = _scene_id(folder)
     if crgnav_scene is not None:  # restore the crgnav scene an export came from
-        attrs.update(seed=int(crgnav_scene["seed"]), spec=str(crgnav_scene["spec"]))
-    return SceneData(scene_id, attrs, arrays, keys, episodes, report)
+        attrs.update(seed=crgnav_scene["seed"], spec=crgnav_scene["spec"])
+    files = {"states": F.GRAPH, "transitions": F.GRAPH, "distance": F.GRAPH, "state_names": F.GRAPH,
+             "goal": vis_name, "visibility": vis_name, "features": F.FEATURES, "detections": det_name,
+             "episodes": F.EPISODE_DIR}
+    return SceneData(scene_id or _scene_id(folder), attrs, arrays, names, episodes,
+                     {"report": dict(report), "files": files})
 
 
 def _oid_position(oid: str) -> list[float] | None:
@@ -373,6 +411,8 @@ def resolve_scenes(data_dir: Path, wanted: list[str] | None) -> tuple[str, ...]:
                 lo, hi = (int(v) for v in item.split("-"))
             except ValueError:
                 raise CrgnavError(f"bad scene range {item!r}; expected A-B such as 1-20") from None
+            if lo > hi:
+                raise CrgnavError(f"bad scene range {item!r}: it is empty ({lo} > {hi}); expected A-B with A <= B")
             numbers = range(lo, hi + 1)
         else:
             numbers = [F.parse_scene_name(item if item.startswith("FloorPlan") else f"FloorPlan{item}") or -1]
@@ -384,6 +424,8 @@ def resolve_scenes(data_dir: Path, wanted: list[str] | None) -> tuple[str, ...]:
                 raise CrgnavError(f"scene folder {data_dir / name} not found")
             if name not in names:
                 names.append(name)
+    if not names:
+        raise CrgnavError(f"--scenes {' '.join(wanted)!r} names no scene")
     return tuple(names)
 
 
@@ -408,14 +450,82 @@ def load_fixed_episodes(episodes_dir: Path | None) -> tuple[dict[str, list[dict]
     return by_scene, read
 
 
-def _export_info(data_dir: Path) -> dict | None:
-    """The crgnav.json an exporter left in ``data_dir``, or None."""
+def _bad_field(path: Path, name: str, want: str, info: dict) -> CrgnavError:
+    if name.split(".")[-1] not in info:
+        return CrgnavError(f"{path}: field {name!r} is missing")
+    return CrgnavError(f"{path}: field {name!r} must be {want}, got {info[name.split('.')[-1]]!r}")
+
+
+def _is_int(value, low: int, high: int | None = None) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low and (high is None or value <= high)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_json(value, kind: type) -> bool:
+    try:
+        return isinstance(value, str) and isinstance(json.loads(value), kind)
+    except ValueError:
+        return False
+
+
+# crgnav.json's "attrs": the file attributes an import restores, and what each must be
+_RESTORED = {
+    "image_size": ("a whole number between 16 and 4096", lambda v: _is_int(v, 16, 4096)),
+    "camera_fov": ("a finite number", _is_number),
+    "camera_height": ("a finite number", _is_number),
+    "agent_radius": ("a finite number", _is_number),
+    "success_distance": ("a finite number", _is_number),
+    "min_target_pixel_fraction": ("a finite number", _is_number),
+    "backbone": ("a JSON object as a string", lambda v: _is_json(v, dict)),
+    "noise": ("a JSON object as a string", lambda v: _is_json(v, dict)),
+}
+RESTORED_ATTRS = tuple(_RESTORED)  # File attributes an exported crgnav dataset carries in crgnav.json
+
+
+def read_export_info(data_dir: Path) -> dict | None:
+    """The crgnav.json an exporter left in ``data_dir`` (checked field by field), or None."""
     path = data_dir / F.CRGNAV_EXPORT
     if not path.is_file():
         return None
     info = _read_json(data_dir, F.CRGNAV_EXPORT, str(data_dir))
-    if not isinstance(info, dict) or "attrs" not in info or "appearance_dim" not in info:
-        raise CrgnavError(f"{path} is not a crgnav export description")
+    if not isinstance(info, dict):
+        raise CrgnavError(f"{path} is not a crgnav export description (a JSON object)")
+    if not _is_int(info.get("appearance_dim"), 1, F.DETR_FEATURE.stop):
+        raise _bad_field(path, "appearance_dim", f"a whole number between 1 and {F.DETR_FEATURE.stop}", info)
+    attrs = info.get("attrs")
+    if not isinstance(attrs, dict):
+        raise _bad_field(path, "attrs", "an object of file attributes", info)
+    if "image_size" not in attrs:
+        raise CrgnavError(f"{path}: field 'attrs.image_size' is missing")
+    for name, (want, ok) in _RESTORED.items():
+        if name in attrs and not ok(attrs[name]):
+            raise CrgnavError(f"{path}: field 'attrs.{name}' must be {want}, got {attrs[name]!r}")
+    scenes = info.get("scenes", {})
+    if not isinstance(scenes, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in scenes.items()):
+        raise _bad_field(path, "scenes", "an object of scene folder names to scene ids", info)
+    return info
+
+
+def read_crgnav_scene(folder: Path) -> dict | None:
+    """The crgnav_scene.json an exporter left in a scene folder (checked field by field), or None."""
+    from toolkit.offline.schema import check_scene_id
+
+    path = folder / F.CRGNAV_SCENE
+    if not path.is_file():
+        return None
+    info = _read_json(folder, F.CRGNAV_SCENE, folder.name)
+    if not isinstance(info, dict):
+        raise CrgnavError(f"{path}: not a crgnav scene description (a JSON object with scene_id, seed, spec)")
+    if "scene_id" not in info:
+        raise CrgnavError(f"{path}: field 'scene_id' is missing")
+    check_scene_id(info["scene_id"], f"{path}: scene_id")
+    if not _is_int(info.get("seed"), 0):
+        raise _bad_field(path, "seed", "a whole number >= 0", info)
+    if not isinstance(info.get("spec"), str):
+        raise _bad_field(path, "spec", "the scene spec as a JSON string", info)
     return info
 
 
@@ -427,77 +537,107 @@ def _backbone_identity(name: str) -> dict:
     return {"arch": "resnet18", "weights": "ai2thor-offline"}
 
 
+class ImportSource:
+    """The scenes of AI2-THOR offline folders (``cfg.scenes`` of ``cfg.data_dir``), read and
+    checked: the folder-reading source of :func:`toolkit.offline.writer.write_dataset`.
+    Everything that can be checked before a scene is read (the export description, the
+    episode pickles, every scene id) is checked on construction."""
+
+    label = "import-ai2thor"
+    noun = "import"
+    config_word = "config"
+
+    def __init__(self, cfg: ImportConfig):
+        data_dir = Path(cfg.data_dir)
+        self.cfg = cfg
+        self.export_info = read_export_info(data_dir)
+        self.fixed, self.episode_files = load_fixed_episodes(Path(cfg.episodes_dir) if cfg.episodes_dir else None)
+        self.ids = scene_ids(data_dir, cfg.scenes)  # {folder name: scene id}
+        self.folders = {sid: name for name, sid in self.ids.items()}
+
+    def scene_ids(self) -> list[str]:
+        return [self.ids[name] for name in self.cfg.scenes]
+
+    def recipe_fingerprint(self) -> str:
+        return self.cfg.fingerprint()  # an import's recipe is its whole config
+
+    def config_fingerprint(self) -> str:
+        return self.cfg.fingerprint()
+
+    def prepare(self) -> None:
+        pass
+
+    def worker_init(self, threads: int) -> None:
+        pass
+
+    def scene(self, scene_id: str) -> SceneData:
+        """One scene, checked by ``toolkit inspect``'s checks at the dtypes the file stores."""
+        name = self.folders[scene_id]
+        data = read_scene(Path(self.cfg.data_dir) / name, F.parse_scene_name(name), self.fixed.get(name), self.cfg,
+                          self.export_info, scene_id)
+        self.check(data)
+        return data
+
+    def check(self, data: SceneData) -> None:
+        """Raise one error line naming the scene and the file if the scene, as the dataset
+        would store it, fails a check of ``toolkit inspect``."""
+        from toolkit.offline.inspect import ArrayGroup, SceneChecks, check_scene
+        from toolkit.offline.schema import stored_arrays
+
+        arrays = stored_arrays(data.arrays)
+        arrays["state_names"] = np.array(data.names, dtype=object)
+        if data.episodes is not None:
+            arrays["episodes"] = np.asarray(data.episodes, np.int32)
+        attrs = self.file_attributes(arrays["features"].shape[1:], arrays["detections/appearance"].shape[-1])
+        _, problems = check_scene(data.scene_id, ArrayGroup(arrays, data.attrs), SceneChecks.of(attrs))
+        if problems:
+            scene = self.folders[data.scene_id]
+            what = problems[0].removeprefix(f"{data.scene_id}: ")
+            files = data.info["files"]
+            source = next((f for k, f in files.items() if what.startswith(k) or what.startswith(f"dataset {k!r}")),
+                          None) or (files["detections"] if what.startswith("detection") else "the imported scene")
+            more = f" ({len(problems) - 1} more problems)" if len(problems) > 1 else ""
+            raise CrgnavError(f"{scene}: {source}: as imported, {what}{more}; nothing was written for this scene")
+
+    def file_attributes(self, feature_shape, appearance_dim: int) -> dict:
+        from toolkit.offline.writer import dataset_attributes
+
+        cfg = self.cfg
+        attrs = dataset_attributes(
+            image_size=cfg.image_size, feature_shape=feature_shape, appearance_dim=appearance_dim,
+            backbone=_backbone_identity(cfg.backbone),
+            noise=json.dumps({"enabled": False, "detector": "the dump's own detections"}),
+            config=cfg.to_dict(), config_fingerprint=cfg.fingerprint(), recipe_fingerprint=cfg.fingerprint(),
+            generator_version="ai2thor-offline")
+        if self.export_info is not None:  # a crgnav export: its dataset's contract
+            attrs.update({k: v for k, v in self.export_info["attrs"].items() if k in RESTORED_ATTRS})
+        return attrs
+
+
 def import_dataset(cfg: ImportConfig, out: Path, force: bool = False, progress: bool = True) -> dict:
     """Import (or resume importing) ``cfg.scenes`` into ``out``; return a summary."""
-    import h5py
-    from tqdm import tqdm
+    from toolkit.offline.writer import write_dataset
 
-    from toolkit.io import ensure_writable_dir
-    from toolkit.offline import schema
-    from toolkit.offline.build import finished_parts
-
-    data_dir = Path(cfg.data_dir)
-    export_info = _export_info(data_dir)
-    fixed, files = load_fixed_episodes(Path(cfg.episodes_dir) if cfg.episodes_dir else None)
-    scene_ids_of = scene_ids(data_dir, cfg.scenes)  # checked before anything is written
-    out = Path(out)
-    parts_dir = out.with_name(out.name + ".parts")
-    if force:
-        shutil.rmtree(parts_dir, ignore_errors=True)
-    in_out = set(_existing_scenes(out, cfg, force))
-    ensure_writable_dir(out)
-    parts_dir.mkdir(parents=True, exist_ok=True)
-    parts = finished_parts(parts_dir, set(scene_ids_of.values()))
-    todo = [n for n in cfg.scenes if scene_ids_of[n] not in in_out and scene_ids_of[n] not in parts]
-    report: Counter = Counter()
-    report["scene not imported"] = sum(len(v) for k, v in fixed.items() if k not in scene_ids_of)
-    states = 0
-    started = time.perf_counter()
-    interrupted = False
-    bar = tqdm(total=len(cfg.scenes), initial=len(cfg.scenes) - len(todo), unit="scene",
-               desc="import-ai2thor", disable=not progress)
+    source = ImportSource(cfg)  # every input checked before anything is written
     try:
-        for name in todo:
-            data = read_scene(data_dir / name, F.parse_scene_name(name), fixed.get(name), cfg, export_info)
-            part = parts_dir / f"{data.scene_id}.h5"
-            tmp = part.with_suffix(".h5.tmp")
-            with h5py.File(tmp, "w") as fh:
-                schema.write_scene(fh, data.scene_id, data.attrs, data.arrays, data.names, data.episodes)
-            tmp.replace(part)
-            parts[data.scene_id] = part
-            report.update(data.report)
-            states += len(data.names)
-            bar.set_postfix(states=states)
-            bar.update(1)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        bar.close()
-    if (todo or not out.exists() or force) and (parts or in_out):
-        _assemble(out, cfg, export_info, parts, in_out)
-    done = len(in_out | set(parts))
-    if not interrupted and done == len(cfg.scenes):
-        shutil.rmtree(parts_dir, ignore_errors=True)
-    summary = {"out": str(out), "scenes": done, "planned": len(cfg.scenes), "imported_now": len(todo),
-               "states_imported_now": states, "wall_s": time.perf_counter() - started,
-               "episode_files": files, "episodes": {k: v for k, v in report.items() if v},
-               "interrupted": interrupted}
-    if interrupted:
-        raise KeyboardInterrupt(summary)
-    return summary
+        summary = write_dataset(source, out, workers=1, force=force, progress=progress)
+    except KeyboardInterrupt as exc:
+        if exc.args and isinstance(exc.args[0], dict):
+            raise KeyboardInterrupt(_import_summary(exc.args[0], source)) from None
+        raise
+    return _import_summary(summary, source)
 
 
-def _existing_scenes(out: Path, cfg: ImportConfig, force: bool) -> list[str]:
-    """Scenes already complete in ``out`` from the same import config."""
-    from toolkit.offline.dataset import check_file, complete_scene_ids
-
-    if not out.exists() or force:
-        return []
-    with check_file(out) as fh:
-        if fh.attrs.get("config_fingerprint") != cfg.fingerprint():
-            raise CrgnavError(f"{out} exists and was written with a different config; use --force to "
-                              "import it again or choose another --out")
-        return complete_scene_ids(fh)
+def _import_summary(summary: dict, source: ImportSource) -> dict:
+    report: Counter = Counter()
+    report["scene not imported"] = sum(len(v) for k, v in source.fixed.items() if k not in source.ids)
+    for res in summary["results"]:
+        report.update(res["report"])
+    return {"out": summary["out"], "scenes": summary["scenes"], "planned": summary["planned"],
+            "imported_now": len(summary["results"]), "states_imported_now": sum(r["states"] for r in summary["results"]),
+            "wall_s": summary["wall_s"], "episode_files": source.episode_files,
+            "episodes": {k: v for k, v in report.items() if v}, "interrupted": summary["interrupted"],
+            "assembled": summary["assembled"]}
 
 
 def _scene_id(folder: Path) -> str:
@@ -508,13 +648,10 @@ def _scene_id(folder: Path) -> str:
     """
     from toolkit.offline.schema import check_scene_id
 
-    path = folder / F.CRGNAV_SCENE
-    if not path.is_file():
+    info = read_crgnav_scene(folder)
+    if info is None:
         return check_scene_id(folder.name, f"{folder.name}: the folder name")
-    info = _read_json(folder, F.CRGNAV_SCENE, folder.name)
-    if not isinstance(info, dict) or "scene_id" not in info:
-        raise CrgnavError(f"{path}: not a crgnav scene description (an object with scene_id)")
-    return check_scene_id(info["scene_id"], f"{path}: scene_id")
+    return info["scene_id"]
 
 
 def scene_ids(data_dir: Path, scenes: tuple[str, ...]) -> dict[str, str]:
@@ -529,40 +666,6 @@ def scene_ids(data_dir: Path, scenes: tuple[str, ...]) -> dict[str, str]:
                               f"({F.CRGNAV_SCENE}); import them into separate files")
         ids[name] = sid
     return ids
-
-
-def _assemble(out: Path, cfg: ImportConfig, export_info: dict | None, parts: dict[str, Path],
-              in_out: set[str]) -> None:
-    import h5py
-
-    from toolkit.offline import schema
-    from toolkit.offline.build import assemble, file_attributes
-    from toolkit.offline.presets import BuildConfig
-
-    shapes = set()
-    for scene_id, path in parts.items():
-        with h5py.File(path, "r") as fh:
-            g = fh[schema.SCENES_GROUP][scene_id]
-            shapes.add((g["features"].shape[1:], g["detections/appearance"].shape[-1]))
-    if out.exists() and in_out:
-        with h5py.File(out, "r") as fh:
-            shapes.add((tuple(json.loads(fh.attrs["feature_shape"])), int(fh.attrs["appearance_dim"])))
-    shapes = {(tuple(int(v) for v in a), int(b)) for a, b in shapes}
-    if len(shapes) > 1:
-        raise CrgnavError(f"the scenes disagree on feature shape / appearance width: {sorted(shapes)}; "
-                          "import them into separate files")
-    feature_shape, appearance_dim = next(iter(shapes))
-    attrs = file_attributes(BuildConfig(preset="ai2thor", image_size=cfg.image_size, seed=cfg.seed),
-                            feature_shape, appearance_dim, _backbone_identity(cfg.backbone))
-    attrs.update(build_config=json.dumps(cfg.to_dict()), config_fingerprint=cfg.fingerprint(),
-                 recipe_fingerprint=cfg.fingerprint(),
-                 generator_version="ai2thor-offline",
-                 noise=json.dumps({"enabled": False, "detector": "the dump's own detections"}))
-    if export_info is not None:
-        attrs.update({k: export_info["attrs"][k] for k in RESTORED_ATTRS if k in export_info["attrs"]})
-    sources = [(p, sid) for sid, p in parts.items() if sid not in in_out]
-    sources += [(out, sid) for sid in in_out]
-    assemble(out, attrs, sources)
 
 
 # ---------------------------------------------------------------------- CLI
@@ -590,6 +693,8 @@ def run(args: argparse.Namespace) -> int:
         raise CrgnavError(f"--episodes-per-scene must be >= 1, got {args.episodes_per_scene}")
     if not 16 <= args.image_size <= 4096:
         raise CrgnavError(f"--image-size must be between 16 and 4096, got {args.image_size}")
+    if args.seed < 0:
+        raise CrgnavError(f"--seed must be >= 0, got {args.seed}")
     data_dir = args.data_dir.resolve()
     cfg = ImportConfig(data_dir=str(data_dir), scenes=resolve_scenes(data_dir, args.scenes),
                        episodes_dir=str(args.episodes.resolve()) if args.episodes else None,
@@ -602,7 +707,7 @@ def run(args: argparse.Namespace) -> int:
         done = f"{s['scenes']} of {s['planned']} scenes are in {args.out}; " if s else ""
         print(f"import-ai2thor: interrupted; {done}rerun the same command to continue")
         return 130
-    if summary["imported_now"] == 0:
+    if not summary["assembled"]:
         print(f"{summary['out']} is up to date: {summary['scenes']} scenes (--force imports again)")
         return 0
     episodes = ", ".join(f"{k} {v}" for k, v in summary["episodes"].items()) or "none"
