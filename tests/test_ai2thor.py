@@ -402,6 +402,103 @@ def test_export_refuses_a_folder_of_other_data_and_replaces_an_earlier_export(sy
     assert not (out / "FloorPlan30").exists() and (out / "FloorPlan1" / "graph.json").is_file()
 
 
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(f.relative_to(root)): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
+
+
+def _beside(out: Path) -> list[str]:
+    """What lies next to an export folder (staging folders, a lock)."""
+    return sorted(p.name for p in out.parent.iterdir() if p.name.startswith((f".{out.name}", f"{out.name}.")))
+
+
+@pytest.fixture(scope="module")
+def small_datasets(tmp_path_factory) -> tuple[Path, Path]:
+    """Two small synthetic datasets: one scene (FloorPlan1 when exported), and two others."""
+    from toolkit.testing import SCENES, write_synthetic_dataset
+
+    root = tmp_path_factory.mktemp("small")
+    return (write_synthetic_dataset(root / "one.h5", scenes=SCENES[:1]),
+            write_synthetic_dataset(root / "two.h5", seed=7, scenes=SCENES[2:4]))
+
+
+@pytest.mark.parametrize("make", ["missing", "not hdf5"])
+def test_an_export_of_a_bad_input_creates_nothing(tmp_path, capsys, make):
+    """The --out folder was created before the input was read."""
+    source = tmp_path / "in.h5"
+    if make == "not hdf5":
+        source.write_text("x")
+    out = tmp_path / "new" / "thor"
+    assert main(["export-ai2thor", str(source), "--out", str(out)]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    assert not out.parent.exists()
+
+
+def test_an_interrupted_or_failed_export_keeps_the_earlier_one(small_datasets, tmp_path, capsys, monkeypatch):
+    """An export over an earlier one deleted its crgnav.json and episode pickles first: a
+    Ctrl-C or a failure left neither export, and the rerun was refused ("holds no earlier export")."""
+    import errno
+
+    one, two = small_datasets
+    out = tmp_path / "thor"
+    assert main(["export-ai2thor", str(one), "--out", str(out), "--no-progress"]) == 0
+    (out / "notes.txt").write_text("mine")  # not the export's: every export keeps it
+    before = _files(out)
+    real = F.dump_episodes
+
+    def interrupted(path, episodes):
+        raise KeyboardInterrupt
+
+    def full(path, episodes):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    for fault, code, needle in ((interrupted, 130, "interrupted"), (full, 2, "No space left on device")):
+        monkeypatch.setattr(F, "dump_episodes", fault)
+        assert main(["export-ai2thor", str(two), "--out", str(out), "--no-progress"]) == code
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and needle in err, err
+        assert _files(out) == before and _beside(out) == []
+    monkeypatch.setattr(F, "dump_episodes", real)
+    assert main(["export-ai2thor", str(two), "--out", str(out), "--no-progress"]) == 0
+    scenes = json.loads((out / "crgnav.json").read_text())["scenes"]
+    assert sorted(scenes) == ["FloorPlan21", "FloorPlan221"]  # FloorPlan1, the earlier export's, is gone
+    assert sorted(p.name for p in out.iterdir()) == sorted([*scenes, "crgnav.json", "notes.txt", "test_val_split"])
+    assert (out / "notes.txt").read_text() == "mine" and _beside(out) == []
+
+
+@pytest.mark.parametrize("killed", ["while writing", "between the renames", "after the renames"])
+def test_an_export_killed_anywhere_is_finished_by_the_next(small_datasets, tmp_path, killed):
+    """What a SIGKILL leaves at each point of an export over an earlier one; the next export
+    ends with one whole export and nothing beside it (no half-written folder, no earlier one)."""
+    import shutil
+
+    one, _ = small_datasets
+    out = tmp_path / "thor"
+    assert main(["export-ai2thor", str(one), "--out", str(out), "--no-progress"]) == 0
+    (out / "notes.txt").write_text("mine")
+    before = _files(out)
+    staging, old = tmp_path / ".thor.export-new", tmp_path / ".thor.export-old"
+    if killed == "while writing":
+        (staging / "FloorPlan1").mkdir(parents=True)  # half a new export
+    elif killed == "between the renames":
+        shutil.copytree(out, staging)
+        out.rename(old)
+    else:
+        shutil.copytree(out, old)
+        (out / "notes.txt").unlink()  # still in the earlier folder, not yet moved over
+    assert main(["export-ai2thor", str(one), "--out", str(out), "--no-progress"]) == 0
+    assert _files(out).keys() == before.keys() and (out / "notes.txt").read_text() == "mine"
+    assert _beside(out) == []
+
+
+def test_an_earlier_export_with_malformed_scenes_is_one_line(synthetic_dataset, tmp_path, capsys):
+    out = tmp_path / "thor"
+    out.mkdir()
+    (out / "crgnav.json").write_text(json.dumps({"scenes": 5}))  # was an internal error (exit 70)
+    assert main(["export-ai2thor", str(synthetic_dataset), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "crgnav.json: field 'scenes' must be an object" in err, err
+
+
 # ---------------------------------------------------------------------- round trips
 def assert_same_dataset(a, b, box_atol: float = 1e-6) -> None:
     """Export -> import keeps transitions, goals, distances, episodes and observations (boxes

@@ -438,7 +438,7 @@ def _writer_args(verb: str, out: Path, synthetic_dataset: Path, thor: Path) -> l
             "export-ai2thor": ["export-ai2thor", str(synthetic_dataset), "--out", str(out), "--no-progress"]}[verb]
 
 
-@pytest.mark.parametrize("verb", ["build-dataset", "import-ai2thor", "merge"])
+@pytest.mark.parametrize("verb", ["build-dataset", "import-ai2thor", "merge", "export-ai2thor"])
 def test_every_writer_holds_the_outputs_lock(verb, synthetic_dataset, thor_folder, tmp_path, capsys):
     """import-ai2thor and export-ai2thor took no lock: two imports into one --out left one
     corrupt file reported as written, and an import into a building --out deleted the
@@ -541,6 +541,23 @@ def test_a_merge_on_a_full_disk_is_one_line_and_reruns(synthetic_dataset, tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == []
     assert run_toolkit(["merge", str(synthetic_dataset), "--out", str(out)]).returncode == 0
     assert_same_contents(synthetic_dataset, out)
+
+
+def test_an_export_on_a_full_disk_is_one_line_and_keeps_the_earlier_one(synthetic_dataset, thor_folder, tmp_path):
+    """On a full disk the export printed a thousand lines of tracebacks and crashed, having
+    deleted the earlier export."""
+    import shutil
+
+    out = tmp_path / "thor"
+    shutil.copytree(thor_folder, out)  # an earlier export
+    before = {str(f.relative_to(out)): f.read_bytes() for f in out.rglob("*") if f.is_file()}
+    args = ["export-ai2thor", str(synthetic_dataset), "--out", str(out), "--no-progress"]
+    _one_line(run_toolkit(args, 200_000), "export-ai2thor", "File too large; nothing partial was kept")
+    assert {str(f.relative_to(out)): f.read_bytes() for f in out.rglob("*") if f.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["thor"]
+    assert run_toolkit(args).returncode == 0
+    assert len(json.loads((out / "crgnav.json").read_text())["scenes"]) == 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["thor"]
 
 
 @pytest.mark.slow  # renders two rooms

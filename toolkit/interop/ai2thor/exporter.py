@@ -7,13 +7,17 @@ appearance in the feature columns, boxes in pixels of the 300 px frame), ``optim
 and ``crgnav_scene.json``; then ``test_val_split/{room}_{val,test}_22.pkl`` (plain dicts and
 numpy arrays) and ``crgnav.json`` (the file attributes, so that importing the folder back
 restores the observation contract). The dataset is read through
-:func:`toolkit.offline.dataset.open_dataset`.
+:func:`toolkit.offline.dataset.open_dataset`, before anything is created. The export is
+written beside ``--out`` and swapped in once complete (:func:`export_dataset`): an earlier
+export is never lost to a killed, interrupted or failed one.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -122,12 +126,10 @@ def detr_rows(nodes: np.ndarray, present: np.ndarray, appearance: np.ndarray) ->
 def _write_h5(path: Path, items, compress: bool = False) -> None:
     """One dataset per state key; ``compress``: gzip (transparent to h5py readers), for the
     mostly-zero detection rows."""
-    import h5py
-
-    from toolkit.io import atomic_path
+    from toolkit.io import atomic_hdf5
 
     opts = {"compression": "gzip", "compression_opts": 4} if compress else {}
-    with atomic_path(path, suffix=".hdf5.tmp") as tmp, h5py.File(tmp, "w") as fh:
+    with atomic_hdf5(path, suffix=".hdf5.tmp") as fh:
         for key, value in items:
             fh.create_dataset(key, data=value, **opts)
 
@@ -139,13 +141,24 @@ def _write_json(path: Path, obj) -> None:
         tmp.write_text(json.dumps(obj))
 
 
-def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True) -> dict:
-    """Write ``path``'s scenes and episodes under ``out_dir``; return a summary."""
-    from tqdm import tqdm
+def staging_dirs(out_dir: Path) -> tuple[Path, Path]:
+    """(the folder a new export is written to, the name the earlier export takes during the
+    swap): hidden siblings of ``out_dir``."""
+    return out_dir.with_name(f".{out_dir.name}.export-new"), out_dir.with_name(f".{out_dir.name}.export-old")
 
-    from toolkit.constants import state_name
+
+def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True) -> dict:
+    """Write ``path``'s scenes and episodes as the folder ``out_dir``; return a summary.
+
+    The dataset is read and checked before anything is created. The export is written into
+    a folder beside ``out_dir`` and swapped in at the end, so an earlier export stays whole
+    until the new one is complete (a killed or failed export leaves it as it was, and the
+    next export finishes or undoes a swap it interrupted). One writer per ``out_dir``
+    (``OUT.lock``, :func:`toolkit.locking.output_lock`).
+    """
+    from toolkit.io import NO_SPACE
+    from toolkit.locking import output_lock
     from toolkit.offline.dataset import open_dataset
-    from toolkit.offline.expert import optimal_actions
 
     ds = open_dataset(path)
     if not ds.scenes:
@@ -153,16 +166,44 @@ def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True)
     if ds.appearance_dim > F.DETR_FEATURE.stop:
         raise CrgnavError(f"{path}: appearance width {ds.appearance_dim} does not fit the DETR layout's "
                           f"{F.DETR_FEATURE.stop} feature columns")
-    out_dir = Path(out_dir)
     numbers = floorplan_numbers(ds)
-    _clear_previous_export(out_dir, {F.scene_name(n) for n in numbers})
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CrgnavError(f"{out_dir} exists and is not a folder")
+    with output_lock(out_dir):
+        _finish_interrupted_swap(out_dir)
+        owned = _earlier_export(out_dir)
+        staging, _ = staging_dirs(out_dir)
+        try:
+            staging.mkdir()
+            summary = _write_export(ds, path, numbers, staging, progress)
+            _swap(out_dir, staging, owned)
+        except OSError as exc:
+            shutil.rmtree(staging, ignore_errors=True)
+            if exc.errno not in NO_SPACE:
+                raise
+            raise CrgnavError(f"{exc.filename or staging}: {exc.strerror}; nothing partial was kept ({out_dir} is "
+                              "as it was): free some space and rerun the same command") from None
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+    return {**summary, "out": str(out_dir)}
+
+
+def _write_export(ds, path, numbers: list[int], out_dir: Path, progress: bool) -> dict:
+    """Every file of the export, into the empty folder ``out_dir``; ``crgnav.json`` last."""
+    from tqdm import tqdm
+
+    from toolkit.constants import state_name
+    from toolkit.offline.expert import optimal_actions
+
     names_all = [state_name(float(x), float(z), int(r), int(h)) for x, z, r, h in ds.states]
     objects_of = []
     for i, s in enumerate(tqdm(ds.scenes, unit="scene", desc="export-ai2thor", disable=not progress)):
         sl = slice(s.offset, s.stop)
         states, goal, names = ds.states[sl], ds.goal[sl], names_all[sl]
         folder = out_dir / F.scene_name(numbers[i])
-        folder.mkdir(parents=True, exist_ok=True)
+        folder.mkdir()
         _write_json(folder / F.GRAPH, graph_json(names, ds.transitions[sl] - s.offset))
         positions = dict.fromkeys((float(x), float(z)) for x, z in states[:, :2])
         _write_json(folder / F.GRID, [{"x": x, "y": F.AGENT_Y, "z": z} for x, z in positions])
@@ -188,29 +229,60 @@ def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True)
         "detr_columns": {"depth": F.DETR_DEPTH}, "attrs": attrs,
         "scenes": {F.scene_name(n): s.scene_id for n, s in zip(numbers, ds.scenes)},
     })
-    return {"out": str(out_dir), "scenes": len(ds.scenes), "states": ds.num_states, "episode_files": written}
+    return {"scenes": len(ds.scenes), "states": ds.num_states, "episode_files": written}
 
 
-def _clear_previous_export(out_dir: Path, names: set[str]) -> None:
-    """Refuse a non-empty folder that is not an earlier export (AI2-THOR data of one's own
-    must not be mixed with or overwritten by an export); from an earlier export, remove the
-    scene folders and episode files this export does not write again."""
-    import shutil
-
+def _earlier_export(out_dir: Path) -> set[str]:
+    """The names an earlier export in ``out_dir`` wrote (its scene folders, ``test_val_split``,
+    ``crgnav.json``), which the new export replaces; everything else in the folder is kept.
+    A non-empty folder that is not an earlier export is refused: AI2-THOR data of one's own
+    must not be mixed with or overwritten by an export."""
     if not out_dir.is_dir() or not any(out_dir.iterdir()):
-        return
+        return set()
     previous = out_dir / F.CRGNAV_EXPORT
     if not previous.is_file():
         raise CrgnavError(f"{out_dir} is not empty and holds no earlier export ({F.CRGNAV_EXPORT}); choose an empty or new folder")
     try:
-        old = json.loads(previous.read_text()).get("scenes", {})
-    except (ValueError, AttributeError):
-        raise CrgnavError(f"{previous} is not a crgnav export description") from None
-    previous.unlink()  # until this export finishes, the folder is not a complete export
-    for name in old:
-        if name not in names and F.parse_scene_name(name) and (out_dir / name).is_dir():
-            shutil.rmtree(out_dir / name)
-    shutil.rmtree(out_dir / F.EPISODE_DIR, ignore_errors=True)
+        info = json.loads(previous.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        raise CrgnavError(f"{previous} is not a crgnav export description (not readable JSON)") from None
+    scenes = info.get("scenes", {}) if isinstance(info, dict) else None
+    if not isinstance(scenes, dict) or not all(isinstance(k, str) for k in scenes):
+        raise CrgnavError(f"{previous}: field 'scenes' must be an object of scene folder names; "
+                          "this folder is not an earlier export")
+    return {F.CRGNAV_EXPORT, F.EPISODE_DIR} | {name for name in scenes if F.parse_scene_name(name)}
+
+
+def _swap(out_dir: Path, staging: Path, owned: set[str]) -> None:
+    """Put the complete export ``staging`` in the place of ``out_dir``: the earlier folder is
+    renamed aside, the new one renamed in, then what of the earlier folder was not its export
+    moves over and the rest is deleted. :func:`_finish_interrupted_swap` completes or undoes
+    a swap that was killed."""
+    _, old = staging_dirs(out_dir)
+    if out_dir.exists():
+        os.rename(out_dir, old)
+    os.rename(staging, out_dir)
+    if old.exists():
+        _carry_over(old, out_dir, owned)
+
+
+def _carry_over(old: Path, out_dir: Path, owned: set[str]) -> None:
+    for entry in old.iterdir():
+        if entry.name not in owned and not (out_dir / entry.name).exists():
+            os.rename(entry, out_dir / entry.name)
+    shutil.rmtree(old)
+
+
+def _finish_interrupted_swap(out_dir: Path) -> None:
+    """Under the lock: a new export a killed run left half-written is removed; a swap it
+    interrupted is completed (the new export was renamed in) or undone (it was not)."""
+    staging, old = staging_dirs(out_dir)
+    if old.exists():
+        if out_dir.exists():  # the new export is in place: finish moving the old folder's own files
+            _carry_over(old, out_dir, _earlier_export(old))
+        else:  # killed between the two renames: the earlier export is still whole
+            os.rename(old, out_dir)
+    shutil.rmtree(staging, ignore_errors=True)
 
 
 def _write_episodes(ds, numbers, names_all, objects_of, split_dir: Path) -> dict[str, int]:
@@ -249,11 +321,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolkit.io import ensure_writable_dir
-
-    if args.out.exists() and not args.out.is_dir():
-        raise CrgnavError(f"{args.out} exists and is not a folder")
-    ensure_writable_dir(args.out / "x")
     summary = export_dataset(args.dataset, args.out, progress=not args.no_progress)
     files = ", ".join(f"{k} ({v})" for k, v in summary["episode_files"].items()) or "no episodes"
     print(f"wrote {summary['out']}: {summary['scenes']} scene folders, {summary['states']} states; "
