@@ -238,6 +238,18 @@ def test_build_bad_input_is_one_line(argv, tmp_path, capsys):
     assert not (tmp_path / "o.h5").exists()
 
 
+def test_absurd_scene_counts_are_refused_up_front_with_estimates(tmp_path, capsys):
+    """``--train-scenes 100000000`` was accepted and listed its plan for ever."""
+    code, _, err = _run_cli(["build-dataset", "--train-scenes", "100000000", "--out", str(tmp_path / "o.h5")], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "400,000,008 scenes" in err and "at most 100,000" in err
+    assert "states" in err and " PB of disk" in err and "years on" in err
+    assert not list(tmp_path.iterdir())
+    from toolkit.offline.presets import load_preset
+
+    load_preset("standard-1000").validate()  # the largest shipped recipe is far below the bound
+
+
 def test_the_finite_check_finds_the_first_bad_state_block_by_block(monkeypatch):
     from toolkit.offline import validate
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -55,6 +56,12 @@ class BuildConfig:
         counts = self.scenes_per_split()
         if any(v < 0 for v in counts.values()) or sum(counts.values()) == 0:
             raise CrgnavError(f"scene counts must be >= 0 and not all zero, got {counts}")
+        scenes = sum(counts.values()) * len(self.room_types)
+        if scenes > MAX_SCENES:
+            states, disk, seconds = estimate(self)
+            raise CrgnavError(f"{scenes:,} scenes ({counts} per room type) is more than one build makes "
+                              f"(at most {MAX_SCENES:,}): about {states:.2g} states, {_size(disk)} of disk and "
+                              f"{_duration(seconds)} on {os.cpu_count() or 1} cores; choose smaller scene counts")
         if not 32 <= self.image_size <= 512:
             raise CrgnavError(f"image size must be between 32 and 512 pixels, got {self.image_size}")
         for name, scale in [("size scale", self.size_scale)] + [(f"{t} scale", v) for t, v in self.room_scales]:
@@ -118,6 +125,45 @@ class BuildConfig:
 
 
 COUNT_FIELDS = ("train_scenes", "val_scenes", "test_scenes")
+
+# A build of more scenes is refused up front: 100 times standard-1000's 1,016 scenes, weeks of
+# rendering on any machine (its plan alone would take minutes to list).
+MAX_SCENES = 100_000
+# For the estimate of a build's size: states per room at size scale 1 (standard-96's 44 new
+# rooms at 0.8: 1,749 a room; smoke's 12 at 0.6: 1,061), the bytes of a state besides its
+# backbone map, and the render + backbone seconds of a state on one core at 64 px (scaling
+# with pixels^1.5: 8.2 ms at 64 px, 23 ms at 128 px; docs/performance.md).
+STATES_PER_ROOM = 2_800
+STATE_BYTES = 2_000
+STATE_SECONDS_64PX = 0.0082
+
+
+def estimate(cfg: BuildConfig) -> tuple[float, float, float]:
+    """(states, bytes, seconds on this machine's cores) of a build of ``cfg``: rough figures."""
+    from math import ceil
+
+    per_type = sum(cfg.scenes_per_split().values())
+    states = sum(per_type * STATES_PER_ROOM * cfg.scene_scale(t) ** 2 for t in cfg.room_types)
+    state_bytes = STATE_BYTES + 2 * 512 * ceil(cfg.image_size / 32) ** 2
+    if cfg.keep_images:
+        state_bytes += 5 * cfg.image_size ** 2  # RGB uint8 + depth float16
+    seconds = states * STATE_SECONDS_64PX * (cfg.image_size / 64) ** 1.5 / (os.cpu_count() or 1)
+    return states, states * state_bytes, seconds
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB", "PB", "EB"):
+        if n < 1000 or unit == "EB":
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    raise AssertionError
+
+
+def _duration(seconds: float) -> str:
+    for unit, length in (("years", 365 * 86400), ("days", 86400), ("hours", 3600), ("minutes", 60)):
+        if seconds >= length:
+            return f"{seconds / length:,.0f} {unit}"
+    return f"{seconds:.0f} seconds"
 
 
 def _digest(d: dict) -> str:
