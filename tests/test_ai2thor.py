@@ -465,7 +465,8 @@ def test_an_interrupted_or_failed_export_keeps_the_earlier_one(small_datasets, t
     assert (out / "notes.txt").read_text() == "mine" and _beside(out) == []
 
 
-@pytest.mark.parametrize("killed", ["while writing", "between the renames", "after the renames"])
+@pytest.mark.parametrize("killed", ["while writing", "between the renames", "after the renames",
+                                    "while deleting the earlier one"])
 def test_an_export_killed_anywhere_is_finished_by_the_next(small_datasets, tmp_path, killed):
     """What a SIGKILL leaves at each point of an export over an earlier one; the next export
     ends with one whole export and nothing beside it (no half-written folder, no earlier one)."""
@@ -482,9 +483,13 @@ def test_an_export_killed_anywhere_is_finished_by_the_next(small_datasets, tmp_p
     elif killed == "between the renames":
         shutil.copytree(out, staging)
         out.rename(old)
-    else:
+    elif killed == "after the renames":
         shutil.copytree(out, old)
         (out / "notes.txt").unlink()  # still in the earlier folder, not yet moved over
+    else:
+        shutil.copytree(out, old)  # notes.txt moved over; crgnav.json the first thing deleted
+        (old / "notes.txt").unlink()
+        (old / "crgnav.json").unlink()
     assert main(["export-ai2thor", str(one), "--out", str(out), "--no-progress"]) == 0
     assert _files(out).keys() == before.keys() and (out / "notes.txt").read_text() == "mine"
     assert _beside(out) == []

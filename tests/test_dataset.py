@@ -137,23 +137,30 @@ def test_goal_states_really_see_the_target(tiny):
                 assert frame.distance[mask].min() <= SUCCESS_DISTANCE
 
 
-@pytest.mark.slow  # builds the tiny dataset
-def test_interrupted_build_resumes_to_same_content(tiny, tmp_path, monkeypatch):
-    out = tmp_path / "resumed.h5"
-    real = build_mod.build_scene
-    calls = {"n": 0}
+class Interrupted:
+    """A scene source that stops, as under Ctrl-C, at its ``at``-th scene."""
 
-    def flaky(task, cfg, parts_dir, *device):
-        calls["n"] += 1
-        if calls["n"] == 3:
+    def __init__(self, source, at: int):
+        self.source, self.at, self.produced = source, at, 0
+
+    def __getattr__(self, name):
+        return getattr(self.source, name)
+
+    def scene(self, scene_id: str):
+        self.produced += 1
+        if self.produced == self.at:
             raise KeyboardInterrupt
-        return real(task, cfg, parts_dir, *device)
+        return self.source.scene(scene_id)
 
-    monkeypatch.setattr(build_mod, "build_scene", flaky)
+
+@pytest.mark.slow  # builds the tiny dataset
+def test_interrupted_build_resumes_to_same_content(tiny, tmp_path):
+    from toolkit.offline.writer import write_dataset
+
+    out = tmp_path / "resumed.h5"
     with pytest.raises(KeyboardInterrupt):
-        build_dataset(TINY, out, workers=1, progress=False)
+        write_dataset(Interrupted(build_mod.BuildSource(TINY), at=3), out, workers=1, progress=False)
     assert inspect_file(out)["scenes"] == 2  # a valid file of the finished scenes
-    monkeypatch.setattr(build_mod, "build_scene", real)
     summary = build_dataset(TINY, out, workers=1, progress=False)
     assert summary["built_now"] == 2
     assert_same_content(tiny, out)

@@ -490,7 +490,8 @@ def run_toolkit(args: list[str], limit: int | None = None, cwd: Path | None = No
 
 
 def _one_line(done: subprocess.CompletedProcess, command: str, needle: str) -> None:
-    lines = done.stderr.strip().splitlines()
+    # pybullet's C library prints its build time when imported: not a line of crgnav's
+    lines = [v for v in done.stderr.strip().splitlines() if not v.startswith("pybullet build time:")]
     assert done.returncode == 2 and len(lines) == 1, (done.returncode, done.stderr[-3000:])
     assert lines[0].startswith(f"toolkit {command}: error:") and needle in lines[0], lines
 
@@ -573,6 +574,41 @@ def test_a_build_on_a_full_disk_is_one_line_and_resumes(tmp_path):
     done = run_toolkit(args)
     assert done.returncode == 0, done.stderr
     assert inspect_file(out)["valid"] and sorted(p.name for p in out.parent.iterdir()) == ["b.h5"]
+
+
+CTRL_C_IN_A_WRITE = """
+import signal, sys
+import numpy as np
+from toolkit import io
+
+real, calls = io._RecordingFile.write, [0]
+
+def write(self, data):  # the 30th write HDF5 asks for: Ctrl-C while HDF5 waits for it
+    calls[0] += 1
+    if calls[0] == 30:
+        signal.raise_signal(signal.SIGINT)
+    return real(self, data)
+
+io._RecordingFile.write = write
+try:
+    with io.atomic_hdf5(sys.argv[1]) as fh:
+        for i in range(20):
+            fh.create_dataset(f"d{i}", data=np.random.default_rng(i).random((100, 100)), chunks=(10, 100),
+                              compression="gzip", fletcher32=True)
+except KeyboardInterrupt:
+    print("interrupted", signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+"""
+
+
+def test_a_ctrl_c_inside_an_hdf5_write_is_raised_after_it(tmp_path):
+    """HDF5 writes through Python callbacks: a KeyboardInterrupt raised inside one (a Ctrl-C at
+    that moment) crashed the process (an export's SIGINT at random times in
+    benchmarks/fault_injection.py left a corrupt file in place, or exit 139)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-c", CTRL_C_IN_A_WRITE, str(tmp_path / "x.h5")], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert (done.returncode, done.stdout, done.stderr) == (0, "interrupted True\n", "")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_an_os_error_of_many_lines_is_one(capsys, monkeypatch):

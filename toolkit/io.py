@@ -3,7 +3,10 @@
 HDF5 files are written through :func:`atomic_hdf5`: HDF5 writes into a Python file object
 that records the first failed write (a full disk, a quota) instead of handing it to the HDF5
 library, so a failed write ends in one ``OSError`` naming the file, never in an HDF5 error
-stack, a file HDF5 cannot close, or a crash when h5py frees its objects.
+stack, a file HDF5 cannot close, or a crash when h5py frees its objects. For the same reason
+no exception may be raised inside that file object's methods, which HDF5 calls: a Ctrl-C
+during the write is held back and raised between the write's steps
+(:func:`interrupt_point`), or when the file is closed.
 """
 
 from __future__ import annotations
@@ -13,7 +16,9 @@ import errno
 import io
 import json
 import os
+import signal
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -100,6 +105,8 @@ class _RecordingFile(io.RawIOBase):
                     view = view[self._file.write(view):]
             except OSError as exc:
                 self.error = exc
+            except Exception as exc:  # anything else: the file is lost all the same, and HDF5 must not see it
+                self.error = OSError(errno.EIO, f"write failed ({type(exc).__name__}: {exc})")
         return size
 
     def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
@@ -125,25 +132,70 @@ class _RecordingFile(io.RawIOBase):
         super().close()
 
 
+class _HeldInterrupt:
+    """Ctrl-C while HDF5 writes through Python callbacks: recorded, not raised."""
+
+    depth = 0  # nested atomic_hdf5 writes in this process
+    pending = False
+    previous: Any = None
+
+
+def _hold_sigint(signum, frame) -> None:
+    _HeldInterrupt.pending = True
+
+
+@contextlib.contextmanager
+def interrupts_held() -> Iterator[None]:
+    """While the body runs, SIGINT only sets a flag (in the main thread, where Python runs its
+    signal handlers), for :func:`interrupt_point` to raise; the previous handler is restored
+    after the body, and a Ctrl-C the body did not raise is handed to it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    if _HeldInterrupt.depth == 0:
+        _HeldInterrupt.previous = signal.signal(signal.SIGINT, _hold_sigint)
+    _HeldInterrupt.depth += 1
+    try:
+        yield
+    finally:
+        _HeldInterrupt.depth -= 1
+        if _HeldInterrupt.depth == 0:
+            signal.signal(signal.SIGINT, _HeldInterrupt.previous)
+            if _HeldInterrupt.pending:  # not raised by the body: hand it to the restored handler
+                _HeldInterrupt.pending = False
+                signal.raise_signal(signal.SIGINT)
+
+
+def interrupt_point() -> None:
+    """Raise the Ctrl-C that came while an HDF5 file was being written by :func:`atomic_hdf5`
+    (a no-op otherwise): called between the steps of a write, where raising is safe."""
+    if _HeldInterrupt.pending:
+        _HeldInterrupt.pending = False
+        raise KeyboardInterrupt
+
+
 @contextlib.contextmanager
 def atomic_hdf5(path: str | os.PathLike, suffix: str = ".h5.tmp") -> Iterator[Any]:
     """Yield an ``h5py.File`` open for writing on a temporary next to ``path``; rename it over
     ``path`` once it is closed and every byte of it was written.
 
     A failed write (a full disk) raises ``OSError`` with the errno of the failure and
-    ``filename`` = ``path``; the temporary is removed and ``path`` is left as it was.
+    ``filename`` = ``path``; the temporary is removed and ``path`` is left as it was. A Ctrl-C
+    is raised at the body's next :func:`interrupt_point`, or before the rename.
     """
     import h5py
 
     path = Path(path)
-    with atomic_path(path, suffix=suffix) as tmp:
+    with interrupts_held(), atomic_path(path, suffix=suffix) as tmp:
         raw = _RecordingFile(tmp)
         fh = None
         try:
             fh = h5py.File(raw, "w")
             yield fh
+            interrupt_point()
             fh.close()
             fh = None
+            interrupt_point()
         except Exception:
             if raw.error is None:
                 raise

@@ -15,6 +15,7 @@ import h5py
 import numpy as np
 
 from toolkit.constants import NUM_CATEGORIES, NUM_MOVEMENT_ACTIONS
+from toolkit.io import interrupt_point
 from toolkit.offline.packed import pack
 
 FORMAT = "crgnav-offline"
@@ -162,6 +163,7 @@ def write_scene(
         group.attrs[key] = value
     for name, array in stored_arrays(arrays).items():
         create_checked(group, name, array, compression)
+        interrupt_point()  # a Ctrl-C held back while the dataset was written
     group.create_dataset(
         "state_names", data=np.array(state_names, dtype=object), dtype=h5py.string_dtype("utf-8")
     )

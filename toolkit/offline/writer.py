@@ -283,7 +283,7 @@ def assemble(out: Path, attrs: dict, sources: Iterable[tuple[Path, str]]) -> Non
     (scenes of a schema version 1 source get their appearance packed on the way)."""
     import h5py
 
-    from toolkit.io import atomic_hdf5
+    from toolkit.io import atomic_hdf5, interrupt_point
 
     with atomic_hdf5(out) as dst:
         for key, value in attrs.items():
@@ -292,6 +292,7 @@ def assemble(out: Path, attrs: dict, sources: Iterable[tuple[Path, str]]) -> Non
         for path, scene_id in sorted(sources, key=lambda p: p[1]):
             with h5py.File(path, "r") as src:
                 copy_scene(src, scene_id, scenes)
+            interrupt_point()
 
 
 def copy_scene(src, scene_id: str, scenes) -> None:

@@ -126,12 +126,13 @@ def detr_rows(nodes: np.ndarray, present: np.ndarray, appearance: np.ndarray) ->
 def _write_h5(path: Path, items, compress: bool = False) -> None:
     """One dataset per state key; ``compress``: gzip (transparent to h5py readers), for the
     mostly-zero detection rows."""
-    from toolkit.io import atomic_hdf5
+    from toolkit.io import atomic_hdf5, interrupt_point
 
     opts = {"compression": "gzip", "compression_opts": 4} if compress else {}
     with atomic_hdf5(path, suffix=".hdf5.tmp") as fh:
         for key, value in items:
             fh.create_dataset(key, data=value, **opts)
+            interrupt_point()
 
 
 def _write_json(path: Path, obj) -> None:
@@ -156,7 +157,7 @@ def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True)
     next export finishes or undoes a swap it interrupted). One writer per ``out_dir``
     (``OUT.lock``, :func:`toolkit.locking.output_lock`).
     """
-    from toolkit.io import NO_SPACE
+    from toolkit.io import NO_SPACE, interrupts_held
     from toolkit.locking import output_lock
     from toolkit.offline.dataset import open_dataset
 
@@ -177,7 +178,8 @@ def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True)
         try:
             staging.mkdir()
             summary = _write_export(ds, path, numbers, staging, progress)
-            _swap(out_dir, staging, owned)
+            with interrupts_held():  # a Ctrl-C now comes after the swap, not halfway
+                _swap(out_dir, staging, owned)
         except OSError as exc:
             shutil.rmtree(staging, ignore_errors=True)
             if exc.errno not in NO_SPACE:
@@ -267,9 +269,13 @@ def _swap(out_dir: Path, staging: Path, owned: set[str]) -> None:
 
 
 def _carry_over(old: Path, out_dir: Path, owned: set[str]) -> None:
+    """Move what ``old`` holds besides its export into ``out_dir``, then delete ``old``,
+    ``crgnav.json`` first: every move comes before the first deletion, so an ``old`` without
+    its ``crgnav.json`` holds nothing to keep."""
     for entry in old.iterdir():
         if entry.name not in owned and not (out_dir / entry.name).exists():
             os.rename(entry, out_dir / entry.name)
+    (old / F.CRGNAV_EXPORT).unlink(missing_ok=True)
     shutil.rmtree(old)
 
 
@@ -278,10 +284,13 @@ def _finish_interrupted_swap(out_dir: Path) -> None:
     interrupted is completed (the new export was renamed in) or undone (it was not)."""
     staging, old = staging_dirs(out_dir)
     if old.exists():
-        if out_dir.exists():  # the new export is in place: finish moving the old folder's own files
-            _carry_over(old, out_dir, _earlier_export(old))
-        else:  # killed between the two renames: the earlier export is still whole
+        whole = (old / F.CRGNAV_EXPORT).is_file() or not any(old.iterdir())  # deletion begins with crgnav.json
+        if whole and not out_dir.exists():  # killed between the two renames: the earlier export is still whole
             os.rename(old, out_dir)
+        elif whole:  # the new export is in place: move the old folder's own files over
+            _carry_over(old, out_dir, _earlier_export(old))
+        else:  # killed while deleting the earlier export, after every move
+            shutil.rmtree(old)
     shutil.rmtree(staging, ignore_errors=True)
 
 
