@@ -1,15 +1,26 @@
-"""Fault injection: kill a build and a pretraining at random points, resume, and compare the
-result array by array with an uninterrupted run.
+"""Fault injection: kill a build, a pretraining, an import and an export at random points,
+resume or rerun, and compare the result with an uninterrupted run.
 
-    python benchmarks/fault_injection.py --reps 20 [--seed 0] [--work DIR]
+    python benchmarks/fault_injection.py --reps 20 [--seed 0] [--work DIR] [--stages build,import,export,pretrain]
 
-Each repetition kills ``toolkit build-dataset`` (SIGKILL or SIGINT, at a random time) until a
-rerun of the same command finishes, then does the same to ``toolkit pretrain`` (resumed with
-``--resume`` once a ``last.pt`` exists). A repetition is clean when the resumed dataset holds
-exactly the reference's datasets and attributes, no ``.parts``, lock or temporary file is left
-next to it, and the resumed run's ``last.pt`` and ``best.pt`` weights equal the reference's.
-The recipe is tiny (one bathroom per split, 32 px) so a repetition takes well under a minute
-on two cores; the exit status is the number of unclean repetitions (0: all clean).
+Each repetition kills each stage's command (SIGKILL or SIGINT, at a random time: up to 0.9
+times the uninterrupted run's time for the build and the pretraining, which resume, and 1.5
+times for the import and the export, which repeat their unfinished work) until a rerun of
+the same command finishes:
+- ``toolkit build-dataset``: the resumed dataset must hold exactly the reference's datasets
+  and attributes;
+- ``toolkit import-ai2thor`` of the reference's export: the same, against an uninterrupted
+  import;
+- ``toolkit export-ai2thor`` of the reference over an earlier export of another dataset:
+  after every kill the folder holds one whole export (the earlier one, the new one, or the
+  earlier one renamed aside mid-swap), and the finished folder equals an uninterrupted
+  export file by file, byte by byte;
+- ``toolkit pretrain`` (resumed with ``--resume`` once a ``last.pt`` exists): its ``last.pt``
+  and ``best.pt`` weights must equal the reference's.
+A repetition is clean when all of that holds and no ``.parts``, lock, temporary or staging
+folder is left next to any output. The recipe is tiny (one bathroom per split, 32 px) so a
+repetition takes about a minute on two cores; the exit status is the number of unclean
+repetitions (0: all clean).
 """
 
 from __future__ import annotations
@@ -18,6 +29,7 @@ import argparse
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -58,7 +70,7 @@ def run_killed(cmd: list[str], rng: random.Random, max_delay: float) -> tuple[in
 
 def until_done(cmd_first: list[str], cmd_resume, rng: random.Random, max_delay: float, log: list) -> None:
     cmd = cmd_first
-    for _ in range(50):
+    for _ in range(100):
         code, how = run_killed(cmd, rng, max_delay)
         log.append(how)
         if how == "finished":
@@ -66,7 +78,7 @@ def until_done(cmd_first: list[str], cmd_resume, rng: random.Random, max_delay: 
                 raise RuntimeError(f"{' '.join(cmd[2:])} exited {code} after {log}")
             return
         cmd = cmd_resume()
-    raise RuntimeError("did not finish in 50 tries")
+    raise RuntimeError("did not finish in 100 tries")
 
 
 def contents(path: Path) -> dict:
@@ -108,54 +120,128 @@ def leftovers(out: Path) -> list[str]:
     return found + [p.name for p in out.parent.glob(f".{out.name}.*")]
 
 
+def folder_files(root: Path) -> dict[str, bytes]:
+    return {str(f.relative_to(root)): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
+
+
+def export_state(out: Path, earlier: dict, new: dict) -> str:
+    """Which whole export ``out`` holds after a kill: "earlier", "new", "earlier, mid-swap"
+    (renamed aside between the swap's two renames), or what is wrong."""
+    if out.is_dir():
+        files = folder_files(out)
+        return "earlier" if files == earlier else "new" if files == new else "BROKEN: neither export"
+    aside = out.with_name(f".{out.name}.export-old")
+    if aside.is_dir() and folder_files(aside) == earlier:
+        return "earlier, mid-swap"
+    return "BROKEN: no export"
+
+
+def until_done_checked(cmd: list[str], rng: random.Random, max_delay: float, log: list, check) -> list[str]:
+    """``until_done`` with ``check()`` after every kill; returns the problems it found."""
+    problems = []
+    for _ in range(100):
+        code, how = run_killed(cmd, rng, max_delay)
+        if how == "finished":
+            log.append(how)
+            if code != 0:
+                raise RuntimeError(f"{' '.join(cmd[2:])} exited {code} after {log}")
+            return problems
+        state = check()
+        log.append(f"{how} ({state})")
+        if state.startswith("BROKEN"):
+            problems.append(f"after {how}: {state}")
+    raise RuntimeError("did not finish in 100 tries")
+
+
+STAGES = ("build", "import", "export", "pretrain")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--reps", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--work", type=Path, default=None, help="working folder (default: a temporary one)")
+    parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated, of {', '.join(STAGES)}")
     args = parser.parse_args()
+    stages = args.stages.split(",")
+    if not set(stages) <= set(STAGES):
+        parser.error(f"--stages: choose from {', '.join(STAGES)}")
     work = args.work or Path(tempfile.mkdtemp(prefix="crgnav-faults-"))
     work.mkdir(parents=True, exist_ok=True)
     recipe = work / "faults.json"
     recipe.write_text(json.dumps(RECIPE))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
 
-    t = time.perf_counter()
+    def timed(cmd: list[str]) -> float:
+        t = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
+        return time.perf_counter() - t
+
     ref = work / "ref.h5"
-    subprocess.run(toolkit("build-dataset", "--preset", str(recipe), "--out", str(ref), "--workers", "1",
-                           "--force", "--no-progress"), env=env, check=True, stdout=subprocess.DEVNULL)
-    build_s = time.perf_counter() - t
-    t = time.perf_counter()
-    ref_run = work / "ref_run"
-    subprocess.run(toolkit("pretrain", "--dataset", str(ref), "--out", str(ref_run), "--force", *PRETRAIN),
-                   env=env, check=True, stdout=subprocess.DEVNULL)
-    train_s = time.perf_counter() - t
-    print(f"reference: build {build_s:.0f}s, pretraining {train_s:.0f}s (kills fall in 0.5 s .. 0.9 x these)",
+    seconds = {"build": timed(toolkit("build-dataset", "--preset", str(recipe), "--out", str(ref), "--workers", "1",
+                                      "--force", "--no-progress"))}
+    ref_thor, ref_import, ref_run = work / "ref_thor", work / "ref_import.h5", work / "ref_run"
+    other = work / "other.h5"  # the earlier export's dataset: another recipe's rooms
+    if "export" in stages or "import" in stages:
+        subprocess.run([sys.executable, "-c", "import sys; from toolkit.testing import write_synthetic_dataset; "
+                        "write_synthetic_dataset(sys.argv[1])", str(other)], env=env, check=True)
+        shutil.rmtree(ref_thor, ignore_errors=True)  # timed over an earlier export, as the repetitions run it
+        subprocess.run(toolkit("export-ai2thor", str(other), "--out", str(ref_thor), "--no-progress"), env=env,
+                       check=True, stdout=subprocess.DEVNULL)
+        seconds["export"] = timed(toolkit("export-ai2thor", str(ref), "--out", str(ref_thor), "--no-progress"))
+        seconds["import"] = timed(toolkit("import-ai2thor", str(ref_thor), "--out", str(ref_import), "--force",
+                                          "--no-progress"))
+    if "pretrain" in stages:
+        seconds["pretrain"] = timed(toolkit("pretrain", "--dataset", str(ref), "--out", str(ref_run), "--force",
+                                            *PRETRAIN))
+    print("reference: " + ", ".join(f"{k} {v:.1f}s" for k, v in seconds.items())
+          + " (kills fall in 0.5 s .. these x 0.9 for build and pretrain, x 1.5 for import and export, + 1 s)",
           flush=True)
+    new_export = folder_files(ref_thor) if "export" in stages else {}
 
     rng = random.Random(args.seed)
     unclean = 0
     for rep in range(args.reps):
         t = time.perf_counter()
-        out, run = work / f"rep{rep}.h5", work / f"rep{rep}_run"
-        build = toolkit("build-dataset", "--preset", str(recipe), "--out", str(out), "--workers", "1", "--no-progress")
-        build_log: list[str] = []
-        until_done(build, lambda build=build: build, rng, max_delay=0.9 * build_s + 1, log=build_log)
-        problems = same_contents(ref, out) + [f"left behind: {n}" for n in leftovers(out)]
-        first = toolkit("pretrain", "--dataset", str(ref), "--out", str(run), *PRETRAIN)
+        logs: dict[str, list[str]] = {}
+        problems: list[str] = []
+        if "build" in stages:
+            out = work / f"rep{rep}.h5"
+            build = toolkit("build-dataset", "--preset", str(recipe), "--out", str(out), "--workers", "1",
+                            "--no-progress")
+            until_done(build, lambda build=build: build, rng, 0.9 * seconds["build"] + 1, logs.setdefault("build", []))
+            problems += same_contents(ref, out) + [f"build left behind: {n}" for n in leftovers(out)]
+        if "import" in stages:
+            out = work / f"rep{rep}_import.h5"
+            cmd = toolkit("import-ai2thor", str(ref_thor), "--out", str(out), "--no-progress")
+            until_done(cmd, lambda cmd=cmd: cmd, rng, 1.5 * seconds["import"] + 1, logs.setdefault("import", []))
+            problems += same_contents(ref_import, out) + [f"import left behind: {n}" for n in leftovers(out)]
+        if "export" in stages:
+            out = work / f"rep{rep}_thor"
+            subprocess.run(toolkit("export-ai2thor", str(other), "--out", str(out), "--no-progress"), env=env,
+                           check=True, stdout=subprocess.DEVNULL)
+            earlier = folder_files(out)
+            cmd = toolkit("export-ai2thor", str(ref), "--out", str(out), "--no-progress")
+            problems += until_done_checked(cmd, rng, 1.5 * seconds["export"] + 1, logs.setdefault("export", []),
+                                           lambda out=out, earlier=earlier: export_state(out, earlier, new_export))
+            if folder_files(out) != new_export:
+                problems.append("the export differs from the uninterrupted one")
+            problems += [f"export left behind: {n}" for n in leftovers(out)]
+        if "pretrain" in stages:
+            run = work / f"rep{rep}_run"
+            first = toolkit("pretrain", "--dataset", str(ref), "--out", str(run), *PRETRAIN)
 
-        def resume(run=run, first=first):
-            return first + ["--resume"] if (run / "last.pt").exists() else first
+            def resume(run=run, first=first):
+                return first + ["--resume"] if (run / "last.pt").exists() else first
 
-        train_log: list[str] = []
-        until_done(first, resume, rng, max_delay=0.9 * train_s + 1, log=train_log)
-        for name in ("last.pt", "best.pt"):
-            problems += same_weights(ref_run / name, run / name)
-        problems += [f"left behind: {n}" for n in leftovers(run)]
+            until_done(first, resume, rng, 0.9 * seconds["pretrain"] + 1, logs.setdefault("pretrain", []))
+            for name in ("last.pt", "best.pt"):
+                problems += same_weights(ref_run / name, run / name)
+            problems += [f"pretrain left behind: {n}" for n in leftovers(run)]
         unclean += bool(problems)
         status = "clean" if not problems else "UNCLEAN: " + "; ".join(problems[:5])
-        print(f"rep {rep}: build [{', '.join(build_log)}], pretrain [{', '.join(train_log)}] "
-              f"-> {status} ({time.perf_counter() - t:.0f}s)", flush=True)
+        print(f"rep {rep}: " + ", ".join(f"{k} [{', '.join(v)}]" for k, v in logs.items())
+              + f" -> {status} ({time.perf_counter() - t:.0f}s)", flush=True)
     print(f"{args.reps - unclean} of {args.reps} repetitions clean (work folder {work})")
     return unclean
 

@@ -55,7 +55,7 @@ def merge(inputs: list[Path], out: Path, quick: bool = False) -> int:
         except OSError as exc:
             if exc.errno not in NO_SPACE:
                 raise
-            raise CrgnavError(no_space_line(exc, out)) from None
+            raise CrgnavError(no_space_line(exc, out, parts=False)) from None
     return len(sources)
 
 

@@ -396,10 +396,12 @@ def write_dataset(source: SceneSource, out: str | os.PathLike, workers: int = 1,
                 parts_dir.rmdir()  # a failed first run leaves no empty parts folder
 
 
-def no_space_line(exc: OSError, out: Path) -> str:
-    """The one line of a write that ran out of space."""
-    return (f"{exc.filename or out}: {exc.strerror}; nothing partial was kept ({out} and its finished scenes "
-            "are as they were): free some space and rerun the same command to continue")
+def no_space_line(exc: OSError, out: Path, parts: bool = True) -> str:
+    """The one line of a write that ran out of space; ``parts``: the writer keeps finished parts."""
+    kept = (f"{out} and the finished scenes in {parts_dir_of(out).name} are as they were" if parts
+            else f"{out} is as it was")
+    return (f"{exc.filename or out}: {exc.strerror}; nothing partial was kept ({kept}): "
+            "free some space and rerun the same command to continue")
 
 
 def _write_locked(source: SceneSource, out: Path, planned: list[str], workers: int, force: bool,
