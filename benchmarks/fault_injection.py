@@ -121,7 +121,14 @@ def leftovers(out: Path) -> list[str]:
 
 
 def folder_files(root: Path) -> dict[str, bytes]:
-    return {str(f.relative_to(root)): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
+    """Every file of an export folder; ``crgnav.json`` without the folder's own path (its
+    ``export_config.out``), so exports of one dataset to two folders compare equal."""
+    files = {str(f.relative_to(root)): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
+    if "crgnav.json" in files:
+        info = json.loads(files["crgnav.json"])
+        info.get("export_config", {}).pop("out", None)
+        files["crgnav.json"] = json.dumps(info, sort_keys=True).encode()
+    return files
 
 
 def export_state(out: Path, earlier: dict, new: dict) -> str:

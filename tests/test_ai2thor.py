@@ -364,7 +364,7 @@ def test_bad_folder_is_one_error_line(case, tmp_path, capsys):
 @pytest.mark.parametrize("argv, needle", [
     (["--scenes", "5-3"], "bad scene range '5-3': it is empty"),
     (["--scenes", ","], "names no scene"),
-    (["--seed", "-5"], "--seed must be >= 0"),
+    (["--seed", "-5"], "argument --seed: value must be at least 0, got -5"),
 ])
 def test_bad_import_arguments_are_one_error_line(fixture_dir, tmp_path, capsys, argv, needle):
     """``--scenes 5-3`` printed "up to date: 0 scenes" and wrote nothing with exit 0;
@@ -400,6 +400,33 @@ def test_export_refuses_a_folder_of_other_data_and_replaces_an_earlier_export(sy
     (out / "crgnav.json").write_text(json.dumps({"scenes": {"FloorPlan30": "kitchen_test_09"}}))
     assert main(["export-ai2thor", str(synthetic_dataset), "--out", str(out), "--no-progress"]) == 0
     assert not (out / "FloorPlan30").exists() and (out / "FloorPlan1" / "graph.json").is_file()
+
+
+def test_import_and_export_take_a_config_file_and_record_it(fixture_dir, small_datasets, tmp_path, capsys):
+    def toml(**fields) -> Path:
+        path = tmp_path / "options.toml"
+        path.write_text("".join(f"{k} = {json.dumps(v)}\n" for k, v in fields.items()))
+        return path
+
+    out = tmp_path / "fp21.h5"
+    config = toml(data_dir=str(fixture_dir), out=str(out), scenes=["21"], seed=3, progress=False)
+    assert main(["import-ai2thor", "--config", str(config), "--episodes-per-scene", "4"]) == 0  # a flag beside it
+    with h5py.File(out, "r") as fh:
+        recorded = json.loads(fh.attrs["build_config"])  # the import config the options resolve to
+    assert (recorded["data_dir"], recorded["scenes"]) == (str(fixture_dir.resolve()), ["FloorPlan21"])
+    assert (recorded["seed"], recorded["episodes_per_scene"], recorded["image_size"]) == (3, 4, 300)
+    for fields, needle in (({"out": "x.h5"}, "data_dir is required"),
+                           ({"data_dir": str(fixture_dir), "out": "y.h5", "image_size": 5}, "image_size must be at least 16"),
+                           ({"data_dir": str(fixture_dir), "out": "y.h5", "backbone": "x"}, "backbone must be one of")):
+        capsys.readouterr()
+        assert main(["import-ai2thor", "--config", str(toml(**fields))]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and needle in err, err
+    one, _ = small_datasets
+    thor = tmp_path / "thor"
+    assert main(["export-ai2thor", "--config", str(toml(dataset=str(one), out=str(thor), progress=False))]) == 0
+    assert json.loads((thor / "crgnav.json").read_text())["export_config"] == {
+        "dataset": str(one), "out": str(thor), "progress": False}
 
 
 def _files(root: Path) -> dict[str, bytes]:

@@ -48,10 +48,13 @@ def contents(path: Path) -> tuple[dict, dict]:
 
 
 def assert_same_file(a: Path, b: Path, features_atol: float = 0.0) -> None:
-    """Equal files; with ``features_atol`` the backbone's arrays within it (and digests of
-    the contents, should the file record any, are not compared)."""
+    """Equal files, but for the record a merge keeps of its own options (``merge_config``);
+    with ``features_atol`` the backbone's arrays within it (and digests of the contents,
+    should the file record any, are not compared)."""
     attrs_a, arrays_a = contents(a)
     attrs_b, arrays_b = contents(b)
+    for attrs in (attrs_a, attrs_b):
+        attrs.pop("merge_config", None)
     if features_atol:
         for d in (attrs_a, attrs_b, *(v for v in (*arrays_a.values(), *arrays_b.values()) if isinstance(v, dict))):
             for key in [k for k in d if "checksum" in k or "sha" in k]:

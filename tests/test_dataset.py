@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -26,7 +27,7 @@ from toolkit.offline.build import build_dataset
 from toolkit.offline.dataset import open_dataset
 from toolkit.offline.graph import bfs_distances
 from toolkit.offline.inspect import inspect_file
-from toolkit.offline.presets import BuildConfig
+from toolkit.offline.presets import BuildConfig, load_preset
 
 TINY = BuildConfig(preset="tiny", train_scenes=1, val_scenes=1, test_scenes=0, image_size=48,
                    size_scale=0.5, episodes_per_scene=6, room_types=("kitchen", "bathroom"))
@@ -255,6 +256,33 @@ def test_absurd_scene_counts_are_refused_up_front_with_estimates(tmp_path, capsy
     from toolkit.offline.presets import load_preset
 
     load_preset("standard-1000").validate()  # the largest shipped recipe is far below the bound
+
+
+def _build_options(argv):
+    from toolkit.cliconfig import OneLineParser
+
+    parser = OneLineParser(prog="toolkit build-dataset")
+    build_mod.add_arguments(parser)
+    return build_mod.config_from_args(parser.parse_args(argv))
+
+
+def test_build_dataset_options_come_from_flags_and_a_config_file(tmp_path, capsys):
+    config = tmp_path / "build.toml"
+    config.write_text('preset = "standard"\ntrain_scenes = 12\nreuse = ["a.h5", "b.h5"]\nworkers = 1\n'
+                      "keep_images = true\n")
+    options = _build_options(["--config", str(config), "--train-scenes", "7"])  # the flag wins
+    recipe = options.recipe()
+    assert (recipe.preset, recipe.train_scenes, recipe.keep_images) == ("standard", 7, True)
+    assert options.reuse == ("a.h5", "b.h5") and options.out_path(recipe) == Path("datasets/build/standard.h5")
+    assert _build_options(["--no-keep-images"]).recipe().keep_images is False
+    assert _build_options([]).recipe() == load_preset("smoke")  # every default is the recipe's
+    for text, needle in (("image_size = 4", "image_size must be at least 32"),
+                         ("train_scenes = 100000000", "at most 100,000"), ("shard = '3/2'", "bad shard spec"),
+                         ("seed = -1", "seed must be at least 0"), ("colour = 1", "unknown keys colour")):
+        config.write_text(text + "\n")
+        code, _, err = _run_cli(["build-dataset", "--config", str(config), "--out", str(tmp_path / "o.h5")], capsys)
+        assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["build.toml"]
 
 
 def test_the_finite_check_finds_the_first_bad_state_block_by_block(monkeypatch):

@@ -462,6 +462,18 @@ def test_an_import_leaves_the_parts_of_a_killed_build_alone(thor_folder, synthet
     assert part.read_bytes() == before and inspect_file(out)["valid"]
 
 
+def test_merge_takes_a_config_file_and_records_it(synthetic_dataset, tmp_path, capsys):
+    config, out = tmp_path / "merge.toml", tmp_path / "m.h5"
+    config.write_text(f"inputs = [{json.dumps(str(synthetic_dataset))}]\nout = {json.dumps(str(out))}\nquick = true\n")
+    assert main(["merge", "--config", str(config)]) == 0
+    with h5py.File(out, "r") as fh:
+        assert json.loads(fh.attrs["merge_config"]) == {"inputs": [str(synthetic_dataset)], "out": str(out), "quick": True}
+    assert inspect_file(out)["valid"]
+    capsys.readouterr()
+    assert main(["merge", "--out", str(tmp_path / "n.h5")]) == 2
+    one_error_line(capsys, "merge", "inputs is required")
+
+
 def test_a_killed_merges_temporary_is_removed_by_the_next(synthetic_dataset, tmp_path):
     out = tmp_path / "merged.h5"
     stale = tmp_path / ".merged.h5.k1ll3d.h5.tmp"  # what a SIGKILLed merge leaves
@@ -496,11 +508,12 @@ def _one_line(done: subprocess.CompletedProcess, command: str, needle: str) -> N
     assert lines[0].startswith(f"toolkit {command}: error:") and needle in lines[0], lines
 
 
-def contents(path: Path) -> dict:
-    """Every attribute and dataset of a file (not the crgnav version), for equality."""
+def contents(path: Path, ignore: tuple[str, ...] = ()) -> dict:
+    """Every attribute and dataset of a file (not the crgnav version, nor the file attributes
+    ``ignore``), for equality."""
     out = {}
     with h5py.File(path, "r") as fh:
-        out["@file"] = {k: str(v) for k, v in fh.attrs.items() if k != "crgnav_version"}
+        out["@file"] = {k: str(v) for k, v in fh.attrs.items() if k not in ("crgnav_version", *ignore)}
 
         def visit(name, obj):
             out[name] = obj[()] if isinstance(obj, h5py.Dataset) else {k: str(v) for k, v in obj.attrs.items()}
@@ -509,8 +522,8 @@ def contents(path: Path) -> dict:
     return out
 
 
-def assert_same_contents(a: Path, b: Path) -> None:
-    ca, cb = contents(a), contents(b)
+def assert_same_contents(a: Path, b: Path, ignore: tuple[str, ...] = ()) -> None:
+    ca, cb = contents(a, ignore), contents(b, ignore)
     assert ca.keys() == cb.keys()
     for key, value in ca.items():
         same = np.array_equal(value, cb[key]) if isinstance(value, np.ndarray) else value == cb[key]
@@ -541,7 +554,7 @@ def test_a_merge_on_a_full_disk_is_one_line_and_reruns(synthetic_dataset, tmp_pa
               f"{out}: File too large; nothing partial was kept")
     assert sorted(p.name for p in tmp_path.iterdir()) == []
     assert run_toolkit(["merge", str(synthetic_dataset), "--out", str(out)]).returncode == 0
-    assert_same_contents(synthetic_dataset, out)
+    assert_same_contents(synthetic_dataset, out, ignore=("merge_config",))  # the merge's own record
 
 
 def test_an_export_on_a_full_disk_is_one_line_and_keeps_the_earlier_one(synthetic_dataset, thor_folder, tmp_path):

@@ -25,16 +25,10 @@ from typing import ClassVar
 
 import numpy as np
 
+from toolkit.cliconfig import add_dataclass_arguments, check_fields, dataclass_from_args, option
 from toolkit.constants import NUM_CATEGORIES
-from toolkit.device import DEVICE_CHOICES_HELP
 from toolkit.errors import CrgnavError
-from toolkit.offline.presets import (
-    BuildConfig,
-    available_presets,
-    load_preset,
-    scene_plan,
-    split_counts,
-)
+from toolkit.offline.presets import BuildConfig, load_preset, scene_plan, split_counts
 from toolkit.offline.writer import SceneData, dataset_attributes
 
 CHUNK = 128  # states rendered and passed through the backbone together
@@ -278,66 +272,104 @@ def _run(todo, cfg, parts_dir, workers, build=None, device: str = "cpu"):
 
 
 # ---------------------------------------------------------------------- CLI
+@dataclass(frozen=True)
+class BuildDatasetConfig:
+    """Options of ``toolkit build-dataset`` (field docstrings are the ``--help`` texts). The
+    recipe fields resolve to the :class:`BuildConfig` that decides the dataset's content
+    (:meth:`recipe`; the file's ``build_config`` attribute records it); the others say where
+    and how the file is built."""
+
+    preset: str = "smoke"
+    """recipe: a preset of toolkit/presets (smoke, standard, standard-96, paper, ...) or a .json path"""
+    out: str | None = None
+    """output file (default: datasets/build/PRESET.h5)"""
+    scenes_per_type: int | None = option(None, min=3)
+    """scenes per room type, split 4:1:1 into train/val/test"""
+    train_scenes: int | None = option(None, min=0, metavar="N")
+    """training scenes per room type (val and test scenes stay the recipe's)"""
+    reuse: tuple[str, ...] = option((), repeat=True, metavar="FILE")
+    """copy the scenes this build shares with FILE (built from the same recipe, any scene counts)
+    instead of building them; repeatable"""
+    image_size: int | None = option(None, min=32, max=512)
+    """square render size in pixels (default: the recipe's)"""
+    seed: int | None = option(None, min=0)
+    """build seed: scene layouts, episodes, random backbone (default: the recipe's)"""
+    workers: int = option(os.cpu_count() or 1, min=1)
+    """parallel scene builders (default: cores)"""
+    backbone: str | None = None
+    """ResNet18 weights: random | imagenet | PATH to a state dict (default: the recipe's)"""
+    keep_images: bool | None = None
+    """also store RGB and depth, for visualization (default: the recipe's)"""
+    noise: str | None = option(None, metavar="MISS,JITTER,FP")
+    """detector noise: miss probability, box jitter, false positives per frame"""
+    shard: str | None = option(None, metavar="K/N")
+    """build only the K-th of N disjoint scene subsets"""
+    device: str = "auto"
+    """where the backbone (ResNet18) pass runs: auto (CUDA when present, else the CPU), cpu, cuda or cuda:N"""
+    force: bool = False
+    """rebuild from scratch"""
+    progress: bool = True
+    """progress bars"""
+
+    def recipe(self) -> BuildConfig:
+        """The preset with these options' overrides, checked (:meth:`BuildConfig.validate`)."""
+        from toolkit.offline.perception import NoiseConfig
+
+        cfg = load_preset(self.preset)
+        overrides: dict = {}
+        if self.scenes_per_type is not None:
+            overrides.update(zip(("train_scenes", "val_scenes", "test_scenes"), split_counts(self.scenes_per_type)))
+        if self.train_scenes is not None:
+            overrides["train_scenes"] = self.train_scenes
+        for name in ("image_size", "seed", "backbone", "keep_images"):
+            if getattr(self, name) is not None:
+                overrides[name] = getattr(self, name)
+        if self.noise:
+            try:
+                miss, jitter, fp = (float(v) for v in self.noise.split(","))
+            except ValueError:
+                raise CrgnavError(f"bad --noise {self.noise!r}; expected MISS,JITTER,FP such as 0.1,0.02,0.2") from None
+            overrides.update(miss_prob=miss, box_jitter=jitter, false_positive_rate=fp)
+        cfg = replace(cfg, **overrides)
+        cfg.validate()
+        NoiseConfig(cfg.miss_prob, cfg.box_jitter, cfg.false_positive_rate).validate()
+        return cfg
+
+    def out_path(self, recipe: BuildConfig) -> Path:
+        return Path(self.out) if self.out else Path("datasets/build") / f"{recipe.preset}.h5"
+
+    def validate(self) -> BuildDatasetConfig:
+        """Every option checked, the recipe resolved: one error line before any work."""
+        from toolkit.limits import check_workers
+
+        check_fields(self)
+        self.recipe()
+        parse_shard(self.shard)
+        check_workers(self.workers)
+        if self.backbone not in (None, "random", "imagenet") and not Path(self.backbone).is_file():
+            raise CrgnavError(f"--backbone must be 'random', 'imagenet' or a state-dict file; {self.backbone} not found")
+        return self
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="smoke", help=f"recipe: {', '.join(available_presets())} or a .json path (default: smoke)")
-    p.add_argument("--out", type=Path, help="output file (default: datasets/build/PRESET.h5)")
-    p.add_argument("--scenes-per-type", type=int, help="scenes per room type, split 4:1:1 into train/val/test")
-    p.add_argument("--train-scenes", type=int, metavar="N",
-                   help="training scenes per room type (val and test scenes stay the recipe's)")
-    p.add_argument("--reuse", type=Path, action="append", default=[], metavar="FILE",
-                   help="copy the scenes this build shares with FILE (built from the same recipe, "
-                        "any scene counts) instead of building them; repeatable")
-    p.add_argument("--image-size", type=int, help="square render size in pixels")
-    p.add_argument("--seed", type=int, help="build seed (scene layouts, episodes, random backbone)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel scene builders (default: cores)")
-    p.add_argument("--backbone", help="ResNet18 weights: random | imagenet | PATH to a state dict")
-    p.add_argument("--keep-images", action="store_true", help="also store RGB and depth (for visualization)")
-    p.add_argument("--noise", metavar="MISS,JITTER,FP", help="detector noise: miss probability, box jitter, false positives per frame")
-    p.add_argument("--shard", metavar="K/N", help="build only the K-th of N disjoint scene subsets")
-    p.add_argument("--device", default="auto", help="where the backbone (ResNet18) pass runs: " + DEVICE_CHOICES_HELP)
-    p.add_argument("--force", action="store_true", help="rebuild from scratch")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_dataclass_arguments(p, BuildDatasetConfig, required=())
 
 
-def config_from_args(args: argparse.Namespace) -> BuildConfig:
-    cfg = load_preset(args.preset)
-    overrides: dict = {}
-    if args.scenes_per_type is not None:
-        overrides.update(zip(("train_scenes", "val_scenes", "test_scenes"), split_counts(args.scenes_per_type)))
-    if args.train_scenes is not None:
-        overrides["train_scenes"] = args.train_scenes
-    for name in ("image_size", "seed", "backbone"):
-        if getattr(args, name) is not None:
-            overrides[name] = getattr(args, name)
-    if args.keep_images:
-        overrides["keep_images"] = True
-    if args.noise:
-        try:
-            miss, jitter, fp = (float(v) for v in args.noise.split(","))
-        except ValueError:
-            raise CrgnavError(f"bad --noise {args.noise!r}; expected MISS,JITTER,FP such as 0.1,0.02,0.2") from None
-        overrides.update(miss_prob=miss, box_jitter=jitter, false_positive_rate=fp)
-    cfg = replace(cfg, **overrides)
-    cfg.validate()
-    from toolkit.offline.perception import NoiseConfig
-
-    NoiseConfig(cfg.miss_prob, cfg.box_jitter, cfg.false_positive_rate).validate()
-    return cfg
+def config_from_args(args: argparse.Namespace) -> BuildDatasetConfig:
+    return dataclass_from_args(BuildDatasetConfig, args).validate()
 
 
 def run(args: argparse.Namespace) -> int:
     from toolkit.device import resolve_device
 
-    cfg = config_from_args(args)
-    shard = parse_shard(args.shard)
-    device = str(resolve_device(args.device))
-    from toolkit.limits import check_workers
-
-    check_workers(args.workers)
-    out = args.out or Path("datasets/build") / f"{cfg.preset}.h5"
+    options = config_from_args(args)
+    cfg = options.recipe()
+    device = str(resolve_device(options.device))
+    out = options.out_path(cfg)
     try:
-        summary = build_dataset(cfg, out, workers=args.workers, shard=shard, force=args.force,
-                                progress=not args.no_progress, reuse=args.reuse, device=device)
+        summary = build_dataset(cfg, out, workers=options.workers, shard=parse_shard(options.shard),
+                                force=options.force, progress=options.progress,
+                                reuse=[Path(r) for r in options.reuse], device=device)
     except KeyboardInterrupt as exc:
         s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else None
         done = f"{s['scenes']} of {s['planned']} scenes are in {out}; " if s else ""

@@ -10,16 +10,20 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from toolkit.cliconfig import add_dataclass_arguments, check_fields, dataclass_from_args, option
 from toolkit.errors import CrgnavError
 from toolkit.offline import schema
 
+MERGE_CONFIG_ATTR = "merge_config"  # JSON: the options of the merge that wrote the file
 
-def merge(inputs: list[Path], out: Path, quick: bool = False) -> int:
+
+def merge(inputs: list[Path], out: Path, quick: bool = False, config: dict | None = None) -> int:
     """Merge files of one recipe (shards, or builds with other scene counts) into ``out``
-    (atomically); returns the number of scenes."""
+    (atomically); returns the number of scenes. ``config``: the command's resolved options,
+    recorded as the ``merge_config`` attribute."""
     from toolkit.io import NO_SPACE
     from toolkit.offline.dataset import check_file, complete_scene_ids, read_attrs
     from toolkit.offline.inspect import inspect_file
@@ -50,6 +54,9 @@ def merge(inputs: list[Path], out: Path, quick: bool = False) -> int:
         if len(configs) > 1:
             attrs.update(counts_attributes(attrs, sorted(sources)))
         attrs.update(recipe_fingerprint=recipe_of(attrs), schema_version=schema.SCHEMA_VERSION)
+        attrs.pop(MERGE_CONFIG_ATTR, None)  # an input's own, when it is a merge's output
+        if config is not None:
+            attrs[MERGE_CONFIG_ATTR] = json.dumps(config)
         try:
             assemble(out, attrs, [(p, sid) for sid, p in sources.items()])
         except OSError as exc:
@@ -72,14 +79,29 @@ def counts_attributes(attrs: dict, scene_ids: list[str]) -> dict:
     return {"build_config": json.dumps(cfg.to_dict()), "config_fingerprint": cfg.fingerprint()}
 
 
+@dataclass(frozen=True)
+class MergeConfig:
+    """Options of ``toolkit merge`` (field docstrings are the ``--help`` texts); the merged file
+    records them in its ``merge_config`` attribute."""
+
+    inputs: tuple[str, ...] = option((), positional=True, metavar="FILE")
+    """files of one recipe to merge (shards, or builds with other scene counts)"""
+    out: str = ""
+    """merged output file"""
+    quick: bool = False
+    """validate the inputs without reading their features, appearance and images"""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("inputs", type=Path, nargs="+", help="files of one recipe to merge (shards, or builds with other scene counts)")
-    p.add_argument("--out", type=Path, required=True, help="merged output file")
-    p.add_argument("--quick", action="store_true",
-                   help="validate the inputs without reading their features, appearance and images")
+    add_dataclass_arguments(p, MergeConfig, required=("inputs", "out"))
+
+
+def config_from_args(args: argparse.Namespace) -> MergeConfig:
+    return check_fields(dataclass_from_args(MergeConfig, args))
 
 
 def run(args: argparse.Namespace) -> int:
-    n = merge(args.inputs, args.out, quick=args.quick)
-    print(f"wrote {args.out}: {n} scenes from {len(args.inputs)} files")
+    options = config_from_args(args)
+    n = merge([Path(p) for p in options.inputs], Path(options.out), quick=options.quick, config=asdict(options))
+    print(f"wrote {options.out}: {n} scenes from {len(options.inputs)} files")
     return 0

@@ -18,10 +18,12 @@ import argparse
 import json
 import os
 import shutil
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from toolkit.cliconfig import add_dataclass_arguments, check_fields, dataclass_from_args, option
 from toolkit.constants import CATEGORIES, NUM_CATEGORIES, ROOM_TYPES
 from toolkit.errors import CrgnavError
 from toolkit.interop.ai2thor import format as F
@@ -148,8 +150,9 @@ def staging_dirs(out_dir: Path) -> tuple[Path, Path]:
     return out_dir.with_name(f".{out_dir.name}.export-new"), out_dir.with_name(f".{out_dir.name}.export-old")
 
 
-def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True) -> dict:
+def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True, config: dict | None = None) -> dict:
     """Write ``path``'s scenes and episodes as the folder ``out_dir``; return a summary.
+    ``config``: the command's resolved options, recorded in ``crgnav.json``.
 
     The dataset is read and checked before anything is created. The export is written into
     a folder beside ``out_dir`` and swapped in at the end, so an earlier export stays whole
@@ -177,7 +180,7 @@ def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True)
         staging, _ = staging_dirs(out_dir)
         try:
             staging.mkdir()
-            summary = _write_export(ds, path, numbers, staging, progress)
+            summary = _write_export(ds, path, numbers, staging, progress, config)
             with interrupts_held():  # a Ctrl-C now comes after the swap, not halfway
                 _swap(out_dir, staging, owned)
         except OSError as exc:
@@ -192,7 +195,7 @@ def export_dataset(path: str | Path, out_dir: str | Path, progress: bool = True)
     return {**summary, "out": str(out_dir)}
 
 
-def _write_export(ds, path, numbers: list[int], out_dir: Path, progress: bool) -> dict:
+def _write_export(ds, path, numbers: list[int], out_dir: Path, progress: bool, config: dict | None) -> dict:
     """Every file of the export, into the empty folder ``out_dir``; ``crgnav.json`` last."""
     from tqdm import tqdm
 
@@ -230,6 +233,7 @@ def _write_export(ds, path, numbers: list[int], out_dir: Path, progress: bool) -
         "format": "crgnav-ai2thor-export", "dataset": str(path), "appearance_dim": ds.appearance_dim,
         "detr_columns": {"depth": F.DETR_DEPTH}, "attrs": attrs,
         "scenes": {F.scene_name(n): s.scene_id for n, s in zip(numbers, ds.scenes)},
+        **({"export_config": config} if config is not None else {}),
     })
     return {"scenes": len(ds.scenes), "states": ds.num_states, "episode_files": written}
 
@@ -323,14 +327,30 @@ def _write_episodes(ds, numbers, names_all, objects_of, split_dir: Path) -> dict
 
 
 # ---------------------------------------------------------------------- CLI
+@dataclass(frozen=True)
+class ExportAi2thorConfig:
+    """Options of ``toolkit export-ai2thor`` (field docstrings are the ``--help`` texts); the
+    export records them in its ``crgnav.json`` (``export_config``)."""
+
+    dataset: str = option("", positional=True, metavar="DATASET")
+    """crgnav dataset file (.h5)"""
+    out: str = option("", metavar="FOLDER")
+    """folder to write FloorPlan<N>/ and test_val_split/ into"""
+    progress: bool = True
+    """a progress bar"""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", type=Path, help="crgnav dataset file (.h5)")
-    p.add_argument("--out", type=Path, required=True, help="folder to write FloorPlan<N>/ and test_val_split/ into")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_dataclass_arguments(p, ExportAi2thorConfig, required=("dataset", "out"))
+
+
+def config_from_args(args: argparse.Namespace) -> ExportAi2thorConfig:
+    return check_fields(dataclass_from_args(ExportAi2thorConfig, args))
 
 
 def run(args: argparse.Namespace) -> int:
-    summary = export_dataset(args.dataset, args.out, progress=not args.no_progress)
+    options = config_from_args(args)
+    summary = export_dataset(options.dataset, options.out, progress=options.progress, config=asdict(options))
     files = ", ".join(f"{k} ({v})" for k, v in summary["episode_files"].items()) or "no episodes"
     print(f"wrote {summary['out']}: {summary['scenes']} scene folders, {summary['states']} states; "
           f"{F.EPISODE_DIR}: {files}")

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from toolkit.cliconfig import add_dataclass_arguments, check_fields, dataclass_from_args, option
 from toolkit.constants import (
     CATEGORY_INDEX,
     HORIZONS,
@@ -669,42 +670,66 @@ def scene_ids(data_dir: Path, scenes: tuple[str, ...]) -> dict[str, str]:
 
 
 # ---------------------------------------------------------------------- CLI
+@dataclass(frozen=True)
+class ImportAi2thorConfig:
+    """Options of ``toolkit import-ai2thor`` (field docstrings are the ``--help`` texts). They
+    resolve to the :class:`ImportConfig` that decides the dataset's content (:meth:`content`;
+    the file's ``build_config`` attribute records it)."""
+
+    data_dir: str = option("", positional=True, metavar="DATA_DIR")
+    """folder of FloorPlan<N> scene folders"""
+    out: str = ""
+    """the crgnav dataset to write (.h5)"""
+    scenes: tuple[str, ...] = option((), metavar="SCENE")
+    """only these scenes: names (FloorPlan1), numbers (1) or ranges (1-20); default all"""
+    episodes: str | None = option(None, metavar="SPLIT_DIR")
+    """a test_val_split folder: fixed episodes from its {room}_{val,test}_22.pkl"""
+    episodes_per_scene: int = option(25, min=1)
+    """episodes drawn by crgnav's rule for a val/test scene without fixed ones"""
+    image_size: int = option(F.FRAME_SIZE, min=16, max=4096)
+    """image size to record (the frames the boxes refer to are 300 px)"""
+    backbone: str = option("ai2thor", choices=BACKBONES)
+    """identity to record for the features: ai2thor (their own) or imagenet (declare them
+    torchvision's ImageNet ResNet18, so crgnav checkpoints of that contract run)"""
+    seed: int = option(0, min=0)
+    """seed of the drawn episodes"""
+    force: bool = False
+    """import from scratch"""
+    progress: bool = True
+    """a progress bar"""
+
+    def content(self) -> ImportConfig:
+        """The import config: the data folder and the episode folder absolute, ``--scenes``
+        resolved to the scene folders (every one of them checked to exist)."""
+        data_dir = Path(self.data_dir).resolve()
+        return ImportConfig(data_dir=str(data_dir), scenes=resolve_scenes(data_dir, list(self.scenes) or None),
+                            episodes_dir=str(Path(self.episodes).resolve()) if self.episodes else None,
+                            image_size=self.image_size, backbone=self.backbone,
+                            episodes_per_scene=self.episodes_per_scene, seed=self.seed)
+
+    def validate(self) -> ImportAi2thorConfig:
+        check_fields(self)
+        self.content()
+        return self
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("data_dir", type=Path, help="folder of FloorPlan<N> scene folders")
-    p.add_argument("--out", type=Path, required=True, help="the crgnav dataset to write (.h5)")
-    p.add_argument("--scenes", nargs="+", metavar="SCENE",
-                   help="only these scenes: names (FloorPlan1), numbers (1) or ranges (1-20); default all")
-    p.add_argument("--episodes", type=Path, metavar="SPLIT_DIR",
-                   help="a test_val_split folder: fixed episodes from its {room}_{val,test}_22.pkl")
-    p.add_argument("--episodes-per-scene", type=int, default=25,
-                   help="episodes drawn by crgnav's rule for a val/test scene without fixed ones (default 25)")
-    p.add_argument("--image-size", type=int, default=F.FRAME_SIZE,
-                   help=f"image size to record (default {F.FRAME_SIZE}, the frames the boxes refer to)")
-    p.add_argument("--backbone", choices=BACKBONES, default="ai2thor",
-                   help="identity to record for the features: ai2thor (their own; default) or imagenet "
-                        "(declare them torchvision's ImageNet ResNet18, so crgnav checkpoints of that contract run)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the drawn episodes (default 0)")
-    p.add_argument("--force", action="store_true", help="import from scratch")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_dataclass_arguments(p, ImportAi2thorConfig, required=("data_dir", "out"))
+
+
+def config_from_args(args: argparse.Namespace) -> ImportAi2thorConfig:
+    return dataclass_from_args(ImportAi2thorConfig, args).validate()
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.episodes_per_scene < 1:
-        raise CrgnavError(f"--episodes-per-scene must be >= 1, got {args.episodes_per_scene}")
-    if not 16 <= args.image_size <= 4096:
-        raise CrgnavError(f"--image-size must be between 16 and 4096, got {args.image_size}")
-    if args.seed < 0:
-        raise CrgnavError(f"--seed must be >= 0, got {args.seed}")
-    data_dir = args.data_dir.resolve()
-    cfg = ImportConfig(data_dir=str(data_dir), scenes=resolve_scenes(data_dir, args.scenes),
-                       episodes_dir=str(args.episodes.resolve()) if args.episodes else None,
-                       image_size=args.image_size, backbone=args.backbone,
-                       episodes_per_scene=args.episodes_per_scene, seed=args.seed)
+    options = config_from_args(args)
+    cfg = options.content()
+    out = Path(options.out)
     try:
-        summary = import_dataset(cfg, args.out, force=args.force, progress=not args.no_progress)
+        summary = import_dataset(cfg, out, force=options.force, progress=options.progress)
     except KeyboardInterrupt as exc:
         s = exc.args[0] if exc.args and isinstance(exc.args[0], dict) else None
-        done = f"{s['scenes']} of {s['planned']} scenes are in {args.out}; " if s else ""
+        done = f"{s['scenes']} of {s['planned']} scenes are in {out}; " if s else ""
         print(f"import-ai2thor: interrupted; {done}rerun the same command to continue")
         return 130
     if not summary["assembled"]:
