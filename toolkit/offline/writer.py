@@ -10,7 +10,7 @@ is :func:`write_dataset`'s, the same for every source:
    (``.OUT.*.h5.tmp`` beside ``OUT``, ``*.h5.tmp`` in ``OUT.parts``) are removed.
 2. Scenes already written are kept: complete in ``OUT`` (same recipe), in ``--reuse`` files
    (same recipe), or finished parts ``OUT.parts/ID.h5`` (a part records its recipe: a part
-   another command left is refused, never overwritten or used).
+   of another recipe, left by another command, is refused, never overwritten or used).
 3. Every other scene is produced and written to its part (atomically), in this process or
    in worker processes; Ctrl-C stops there and keeps what is finished.
 4. ``OUT`` is assembled from the parts and the kept scenes into a temporary file that is
@@ -19,8 +19,9 @@ is :func:`write_dataset`'s, the same for every source:
    part's datasets, shapes and dtypes); ``OUT.parts`` goes when it is empty.
 
 Every HDF5 file is written through :func:`toolkit.io.atomic_hdf5`: a full disk is one
-``OSError``, the temporary is removed, the finished parts and the old ``OUT`` stay, and
-rerunning the command once there is space continues. ``merge`` uses steps 1, 4 and 5
+error line, the temporary is removed, the finished parts and the old ``OUT`` stay, and
+rerunning the command once there is space continues; a Ctrl-C during a write is raised
+between its datasets or scenes. ``merge`` uses steps 1, 4 and 5
 (:func:`held_output`, :func:`assemble`, :func:`verified_scenes`) on its input files' scenes.
 """
 
