@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -26,7 +27,7 @@ from toolkit.offline.build import build_dataset
 from toolkit.offline.dataset import open_dataset
 from toolkit.offline.graph import bfs_distances
 from toolkit.offline.inspect import inspect_file
-from toolkit.offline.presets import BuildConfig
+from toolkit.offline.presets import BuildConfig, load_preset
 
 TINY = BuildConfig(preset="tiny", train_scenes=1, val_scenes=1, test_scenes=0, image_size=48,
                    size_scale=0.5, episodes_per_scene=6, room_types=("kitchen", "bathroom"))
@@ -137,23 +138,30 @@ def test_goal_states_really_see_the_target(tiny):
                 assert frame.distance[mask].min() <= SUCCESS_DISTANCE
 
 
-@pytest.mark.slow  # builds the tiny dataset
-def test_interrupted_build_resumes_to_same_content(tiny, tmp_path, monkeypatch):
-    out = tmp_path / "resumed.h5"
-    real = build_mod.build_scene
-    calls = {"n": 0}
+class Interrupted:
+    """A scene source that stops, as under Ctrl-C, at its ``at``-th scene."""
 
-    def flaky(task, cfg, parts_dir, *device):
-        calls["n"] += 1
-        if calls["n"] == 3:
+    def __init__(self, source, at: int):
+        self.source, self.at, self.produced = source, at, 0
+
+    def __getattr__(self, name):
+        return getattr(self.source, name)
+
+    def scene(self, scene_id: str):
+        self.produced += 1
+        if self.produced == self.at:
             raise KeyboardInterrupt
-        return real(task, cfg, parts_dir, *device)
+        return self.source.scene(scene_id)
 
-    monkeypatch.setattr(build_mod, "build_scene", flaky)
+
+@pytest.mark.slow  # builds the tiny dataset
+def test_interrupted_build_resumes_to_same_content(tiny, tmp_path):
+    from toolkit.offline.writer import write_dataset
+
+    out = tmp_path / "resumed.h5"
     with pytest.raises(KeyboardInterrupt):
-        build_dataset(TINY, out, workers=1, progress=False)
+        write_dataset(Interrupted(build_mod.BuildSource(TINY), at=3), out, workers=1, progress=False)
     assert inspect_file(out)["scenes"] == 2  # a valid file of the finished scenes
-    monkeypatch.setattr(build_mod, "build_scene", real)
     summary = build_dataset(TINY, out, workers=1, progress=False)
     assert summary["built_now"] == 2
     assert_same_content(tiny, out)
@@ -236,6 +244,45 @@ def test_build_bad_input_is_one_line(argv, tmp_path, capsys):
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "o.h5").exists()
+
+
+def test_absurd_scene_counts_are_refused_up_front_with_estimates(tmp_path, capsys):
+    """``--train-scenes 100000000`` was accepted and listed its plan for ever."""
+    code, _, err = _run_cli(["build-dataset", "--train-scenes", "100000000", "--out", str(tmp_path / "o.h5")], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "400,000,008 scenes" in err and "at most 100,000" in err
+    assert "states" in err and " PB of disk" in err and "years on" in err
+    assert not list(tmp_path.iterdir())
+    from toolkit.offline.presets import load_preset
+
+    load_preset("standard-1000").validate()  # the largest shipped recipe is far below the bound
+
+
+def _build_options(argv):
+    from toolkit.cliconfig import OneLineParser
+
+    parser = OneLineParser(prog="toolkit build-dataset")
+    build_mod.add_arguments(parser)
+    return build_mod.config_from_args(parser.parse_args(argv))
+
+
+def test_build_dataset_options_come_from_flags_and_a_config_file(tmp_path, capsys):
+    config = tmp_path / "build.toml"
+    config.write_text('preset = "standard"\ntrain_scenes = 12\nreuse = ["a.h5", "b.h5"]\nworkers = 1\n'
+                      "keep_images = true\n")
+    options = _build_options(["--config", str(config), "--train-scenes", "7"])  # the flag wins
+    recipe = options.recipe()
+    assert (recipe.preset, recipe.train_scenes, recipe.keep_images) == ("standard", 7, True)
+    assert options.reuse == ("a.h5", "b.h5") and options.out_path(recipe) == Path("datasets/build/standard.h5")
+    assert _build_options(["--no-keep-images"]).recipe().keep_images is False
+    assert _build_options([]).recipe() == load_preset("smoke")  # every default is the recipe's
+    for text, needle in (("image_size = 4", "image_size must be at least 32"),
+                         ("train_scenes = 100000000", "at most 100,000"), ("shard = '3/2'", "bad shard spec"),
+                         ("seed = -1", "seed must be at least 0"), ("colour = 1", "unknown keys colour")):
+        config.write_text(text + "\n")
+        code, _, err = _run_cli(["build-dataset", "--config", str(config), "--out", str(tmp_path / "o.h5")], capsys)
+        assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["build.toml"]
 
 
 def test_the_finite_check_finds_the_first_bad_state_block_by_block(monkeypatch):
