@@ -3,6 +3,7 @@ finiteness, index ranges), one writer per ``--out``, and every bad input is one 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -587,6 +588,42 @@ def test_a_build_on_a_full_disk_is_one_line_and_resumes(tmp_path):
     done = run_toolkit(args)
     assert done.returncode == 0, done.stderr
     assert inspect_file(out)["valid"] and sorted(p.name for p in out.parent.iterdir()) == ["b.h5"]
+
+
+class _DiskOf:
+    """A raw file that takes ``room`` bytes and then fails as a full disk does."""
+
+    def __init__(self, inner, room: int):
+        self.inner, self.room = inner, room
+
+    def write(self, view):
+        fits = self.room - self.inner.tell()
+        if fits <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return self.inner.write(view[:fits])
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def test_hdf5_reads_back_what_it_wrote_after_the_disk_filled(tmp_path):
+    """HDF5 is told a failed write was done and goes on: reading back its own structures as
+    zeros crashed it (exit -11 in create_dataset; the full-disk build test at some path
+    lengths). Small writes after the failure are served from memory; bulk data is not kept."""
+    from toolkit import io as io_mod
+
+    raw = io_mod._RecordingFile(tmp_path / "x")
+    raw._file = _DiskOf(raw._file, room=10)
+    assert raw.write(b"a" * 8) == 8
+    assert raw.write(b"bcdefg") == 6 and raw.error.errno == errno.ENOSPC  # 2 bytes reach the disk
+    big = io_mod._RecordingFile.KEPT_BLOCK + 1
+    assert raw.write(b"z" * big) == big
+    raw.seek(4)
+    buffer = bytearray(12)
+    assert raw.readinto(buffer) == 12 and bytes(buffer) == b"aaaabcdefgzz"[:10] + b"\0\0"
+    assert raw.tell() == 16
+    raw.close()
+    assert (tmp_path / "x").read_bytes() == b"aaaaaaaabc"
 
 
 CTRL_C_IN_A_WRITE = """

@@ -78,14 +78,23 @@ class _RecordingFile(io.RawIOBase):
     """A file opened for HDF5's file-object driver that keeps the first failed write.
 
     A write that fails (``ENOSPC``, ``EDQUOT``, ``EIO``, ...) is recorded and reported to HDF5
-    as done, and nothing more is written: the library never sees an error it cannot recover
-    from, and :func:`atomic_hdf5` raises the recorded one once HDF5 has closed the file.
+    as done, and nothing more reaches the disk: the library never sees an error it cannot
+    recover from, and :func:`atomic_hdf5` raises the recorded one once HDF5 has closed the
+    file. HDF5 reads back its own metadata while it goes on writing, and crashes on zeros
+    where it wrote a structure (an exit -11 in ``create_dataset`` on a full disk), so the
+    small writes that did not reach the disk are kept in memory and served to its reads.
     """
+
+    KEPT_BLOCK = 1 << 20  # HDF5's metadata blocks are far smaller; chunks of images are larger
+    KEPT_TOTAL = 64 << 20
 
     def __init__(self, path: Path):
         super().__init__()
         self._file = open(path, "w+b", buffering=0)  # noqa: SIM115 -- closed in close()
         self.error: OSError | None = None
+        # writes after the failure that HDF5 may read back (its metadata), served by readinto
+        self._unwritten: list[tuple[int, bytes]] = []
+        self._unwritten_bytes = 0
 
     def readable(self) -> bool:
         return True
@@ -97,20 +106,48 @@ class _RecordingFile(io.RawIOBase):
         return True
 
     def readinto(self, buffer) -> int:
-        return self._file.readinto(buffer)
+        if self.error is None:
+            return self._file.readinto(buffer)
+        # after a failed write HDF5 goes on (it was told the write was done) and reads back
+        # what it wrote: from the disk what reached it, the rest from the unwritten blocks
+        out = memoryview(buffer).cast("B")
+        start = self._file.tell()
+        got = self._file.readinto(out) or 0
+        out[got:] = bytes(len(out) - got)
+        end = start + len(out)
+        for offset, block in self._unwritten:
+            lo, hi = max(start, offset), min(end, offset + len(block))
+            if lo < hi:
+                out[lo - start:hi - start] = block[lo - offset:hi - offset]
+        self._file.seek(end)
+        return len(out)
 
     def write(self, data) -> int:
-        size = memoryview(data).nbytes
+        view = memoryview(data).cast("B")
+        size = view.nbytes
         if self.error is None:
+            start = self._file.tell()
             try:
-                view = memoryview(data)
                 while len(view):  # a raw write may write less than asked
                     view = view[self._file.write(view):]
+                return size
             except OSError as exc:
                 self.error = exc
             except Exception as exc:  # anything else: the file is lost all the same, and HDF5 must not see it
                 self.error = OSError(errno.EIO, f"write failed ({type(exc).__name__}: {exc})")
+            self._file.seek(start + size - len(view))
+        self._keep_unwritten(view)
         return size
+
+    def _keep_unwritten(self, view: memoryview) -> None:
+        """Keep a write that did not reach the disk if it may be HDF5 metadata (small blocks,
+        up to a bounded total), so that reading it back does not hand HDF5 zeros where its
+        own structures should be: the library crashes on those. Bulk data is dropped."""
+        offset = self._file.tell()
+        if len(view) <= self.KEPT_BLOCK and self._unwritten_bytes + len(view) <= self.KEPT_TOTAL:
+            self._unwritten.append((offset, bytes(view)))
+            self._unwritten_bytes += len(view)
+        self._file.seek(offset + len(view))
 
     def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
         return self._file.seek(offset, whence)
