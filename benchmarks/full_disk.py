@@ -26,8 +26,8 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# tests/test_reliability.py's full-disk build: one bathroom per split, 32 px
-RECIPE = {"train_scenes": 1, "val_scenes": 1, "test_scenes": 0, "image_size": 32, "size_scale": 0.5,
+# tests/test_reliability.py's full-disk build: one bathroom, 32 px
+RECIPE = {"train_scenes": 1, "val_scenes": 0, "test_scenes": 0, "image_size": 32, "size_scale": 0.5,
           "episodes_per_scene": 4, "room_types": ["bathroom"]}
 
 

@@ -17,9 +17,9 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 CLUSTER = REPO / "examples" / "cluster"
-# 2 scenes (1 train, 1 val) of one room type at 48 px: a shard each
+# 2 scenes (1 train, 1 val) of one room type at 32 px: a shard each
 RECIPE = {"description": "two small rooms", "train_scenes": 1, "val_scenes": 1, "test_scenes": 0,
-          "image_size": 48, "size_scale": 0.5, "episodes_per_scene": 4, "backbone": "random", "seed": 3,
+          "image_size": 32, "size_scale": 0.5, "episodes_per_scene": 4, "backbone": "random", "seed": 3,
           "room_types": ["bathroom"]}
 
 

@@ -33,10 +33,22 @@ TINY = BuildConfig(preset="tiny", train_scenes=1, val_scenes=1, test_scenes=0, i
                    size_scale=0.5, episodes_per_scene=6, room_types=("kitchen", "bathroom"))
 
 
+# two bathrooms at 32 px (a train and a val room): the build that the resume, shard and
+# rebuild tests repeat, a third of TINY's states at a smaller image
+BATHROOMS = replace(TINY, preset="bathrooms", room_types=("bathroom",), image_size=32)
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny") / "tiny.h5"
     build_dataset(TINY, out, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def bathrooms(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bathrooms") / "bathrooms.h5"
+    build_dataset(BATHROOMS, out, workers=1, progress=False)
     return out
 
 
@@ -154,36 +166,36 @@ class Interrupted:
         return self.source.scene(scene_id)
 
 
-@pytest.mark.slow  # builds the tiny dataset
-def test_interrupted_build_resumes_to_same_content(tiny, tmp_path):
+@pytest.mark.slow  # builds two rooms
+def test_interrupted_build_resumes_to_same_content(bathrooms, tmp_path):
     from toolkit.offline.writer import write_dataset
 
     out = tmp_path / "resumed.h5"
     with pytest.raises(KeyboardInterrupt):
-        write_dataset(Interrupted(build_mod.BuildSource(TINY), at=3), out, workers=1, progress=False)
-    assert inspect_file(out)["scenes"] == 2  # a valid file of the finished scenes
-    summary = build_dataset(TINY, out, workers=1, progress=False)
-    assert summary["built_now"] == 2
-    assert_same_content(tiny, out)
+        write_dataset(Interrupted(build_mod.BuildSource(BATHROOMS), at=2), out, workers=1, progress=False)
+    assert inspect_file(out)["scenes"] == 1  # a valid file of the finished scene
+    summary = build_dataset(BATHROOMS, out, workers=1, progress=False)
+    assert summary["built_now"] == 1
+    assert_same_content(bathrooms, out)
     assert not out.with_name(out.name + ".parts").exists()
 
 
-@pytest.mark.slow  # builds the tiny dataset
-def test_shards_merge_to_the_full_build(tiny, tmp_path):
+@pytest.mark.slow  # builds three rooms
+def test_shards_merge_to_the_full_build(bathrooms, tmp_path):
     a, b, merged = tmp_path / "a.h5", tmp_path / "b.h5", tmp_path / "all.h5"
-    build_dataset(TINY, a, shard=(1, 2), progress=False)
-    build_dataset(TINY, b, shard=(2, 2), progress=False)
+    build_dataset(BATHROOMS, a, shard=(1, 2), progress=False)
+    build_dataset(BATHROOMS, b, shard=(2, 2), progress=False)
     assert main(["merge", str(a), str(b), "--out", str(merged)]) == 0
-    assert_same_content(tiny, merged)
+    assert_same_content(bathrooms, merged)
     other = tmp_path / "other.h5"
-    build_dataset(replace(TINY, seed=1, room_types=("bathroom",), val_scenes=0), other, progress=False)
+    build_dataset(replace(BATHROOMS, seed=1, val_scenes=0), other, progress=False)
     assert main(["merge", str(a), str(other), "--out", str(tmp_path / "bad.h5")]) == 2
 
 
-@pytest.mark.slow  # builds the tiny dataset
-def test_rebuild_with_other_config_needs_force(tiny, tmp_path, capsys):
+@pytest.mark.slow  # builds two rooms
+def test_rebuild_with_other_config_needs_force(tmp_path, capsys):
     out = tmp_path / "x.h5"
-    cfg = replace(TINY, room_types=("bathroom",), val_scenes=0)
+    cfg = replace(BATHROOMS, val_scenes=0)
     build_dataset(cfg, out, progress=False)
     with pytest.raises(Exception, match="different recipe"):
         build_dataset(replace(cfg, seed=3), out, progress=False)

@@ -575,11 +575,11 @@ def test_an_export_on_a_full_disk_is_one_line_and_keeps_the_earlier_one(syntheti
     assert sorted(p.name for p in tmp_path.iterdir()) == ["thor"]
 
 
-@pytest.mark.slow  # renders two rooms
+@pytest.mark.slow  # renders a room twice
 def test_a_build_on_a_full_disk_is_one_line_and_resumes(tmp_path):
     """A build on a full disk printed the HDF5 message's two lines."""
-    recipe = tmp_path / "two.json"
-    recipe.write_text(json.dumps({"train_scenes": 1, "val_scenes": 1, "test_scenes": 0, "image_size": 32,
+    recipe = tmp_path / "one.json"
+    recipe.write_text(json.dumps({"train_scenes": 1, "val_scenes": 0, "test_scenes": 0, "image_size": 32,
                                   "size_scale": 0.5, "episodes_per_scene": 4, "room_types": ["bathroom"]}))
     out = tmp_path / "full" / "b.h5"
     args = ["build-dataset", "--preset", str(recipe), "--out", str(out), "--workers", "1", "--no-progress"]
