@@ -69,8 +69,8 @@ def measure(dataset, workers: int, steps: int, num_steps: int, envs: int, precis
     q, stop = ctx.Queue(), ctx.Event()
     progress = Progress(ctx)
     procs = [ctx.Process(target=worker_main, daemon=True,
-                         args=(r, cfg, model_cfg, dataset, optimizer, q, stop, progress,
-                               (None, None), 1000 + r, None, device)) for r in range(workers)]
+                         args=(r, cfg, model_cfg, dataset, optimizer, q, stop, progress, (None, None), 1000 + r),
+                         kwargs={"device": device}) for r in range(workers)]
     for p in procs:
         p.start()
     started: set[int] = set()
