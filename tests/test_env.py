@@ -249,10 +249,12 @@ def _child_args(dataset, outbox):
     outbox.put((info, all(t.is_shared() for t in dataset._tensors.values()), float(obs["features"].astype(np.float32).sum())))
 
 
+@pytest.mark.slow  # spawns a process
 def test_shared_dataset_works_in_a_spawned_child(synthetic_dataset):
     _spawn_and_check(open_dataset(synthetic_dataset).share_memory(), via_args=False)
 
 
+@pytest.mark.slow  # spawns a process
 def test_shared_dataset_passed_as_process_args(synthetic_dataset):
     _spawn_and_check(open_dataset(synthetic_dataset).share_memory(), via_args=True)
 

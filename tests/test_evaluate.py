@@ -278,6 +278,7 @@ class _DoneFirst(NeuralAgent):
         return logits
 
 
+@pytest.mark.slow  # plays the split with three agents
 def test_done_mask_never_plays_done_out_of_view(synthetic):
     present = synthetic.present
     for agent in (_DoneFirst(synthetic), _neural("bc", synthetic), _neural("a3c", synthetic)):

@@ -531,6 +531,7 @@ def assert_same_contents(a: Path, b: Path, ignore: tuple[str, ...] = ()) -> None
         assert same, key
 
 
+@pytest.mark.slow  # runs toolkit in subprocesses
 @pytest.mark.parametrize("share", [0.2, 0.9], ids=["the first scene", "the assembly"])
 def test_an_import_on_a_full_disk_is_one_line_and_resumes(thor_folder, tmp_path, share):
     """On a full disk the import crashed (exit 139) after pages of h5py messages, with no
@@ -558,6 +559,7 @@ def test_a_merge_on_a_full_disk_is_one_line_and_reruns(synthetic_dataset, tmp_pa
     assert_same_contents(synthetic_dataset, out, ignore=("merge_config",))  # the merge's own record
 
 
+@pytest.mark.slow  # runs toolkit in subprocesses
 def test_an_export_on_a_full_disk_is_one_line_and_keeps_the_earlier_one(synthetic_dataset, thor_folder, tmp_path):
     """On a full disk the export printed a thousand lines of tracebacks and crashed, having
     deleted the earlier export."""

@@ -294,6 +294,7 @@ class _ObservedLock:
         self.lock.release()
 
 
+@pytest.mark.slow  # spawns two processes
 def test_shared_adam_steps_are_serialized_across_processes():
     """Lock-free Adam blows up on sparse gradients (a step between another worker's first- and
     second-moment updates divides by eps), so steps take a lock shared by every worker."""

@@ -200,6 +200,7 @@ def _die(job):
     os._exit(3)
 
 
+@pytest.mark.slow  # spawns a build worker
 def test_a_dying_build_worker_is_an_error_not_a_hang(tmp_path):
     from toolkit.errors import CrgnavError
     from toolkit.offline.build import SceneTask, _run

@@ -41,6 +41,7 @@ SPEC_HASHES = {("kitchen", 0): "d76e43c99e6bfd4a", ("living_room", 0): "920a198e
                ("bedroom", 0): "4ab6db90f0f4bbf7", ("bathroom", 0): "e1ec60cb8b6bb5e8"}
 
 
+@pytest.mark.slow  # generates every recorded spec
 def test_specs_are_those_of_this_generator_version(specs):
     import hashlib
 

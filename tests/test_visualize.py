@@ -71,6 +71,7 @@ def _check_outputs(out, expected):
     return index
 
 
+@pytest.mark.slow  # draws every figure
 def test_writes_every_figure(synthetic_dataset, synthetic_ckpt, runs, tmp_path, capsys):
     out = tmp_path / "figs"
     argv = ["visualize", "--dataset", str(synthetic_dataset), "--checkpoint", str(synthetic_ckpt),
@@ -184,6 +185,7 @@ def test_bad_input_is_one_error_line(synthetic_dataset, synthetic_ckpt, foreign,
     assert len(err) == 1 and "error" in err[0] and "Traceback" not in err[0]
 
 
+@pytest.mark.slow  # runs toolkit in a subprocess
 def test_bad_checkpoint_subprocess(synthetic_dataset, foreign):
     r = subprocess.run([sys.executable, "-m", "toolkit", "visualize", "--dataset", str(synthetic_dataset),
                         "--checkpoint", str(foreign / "foreign.pt"), "--out", str(foreign / "figs")],
