@@ -36,6 +36,11 @@ RECIPES: dict[str, dict[str, list[str]]] = {
             "finetune": [*A3C, "--steps", "40000"]},
     # toolkit pretrain's defaults; A3C as the standard quick start runs it
     "new": {"pretrain": [], "finetune": [*A3C, "--steps", "40000"]},
+    # a candidate for the defaults, being measured: half the expert trajectories, one epoch,
+    # four DAgger rounds on their new samples plus as many replayed, val SR on 160 episodes
+    "fast": {"pretrain": ["--episodes", "6000", "--epochs", "1", "--dagger", "4", "--dagger-episodes", "2000",
+                          "--dagger-replay", "1.0", "--val-sr-episodes", "160"],
+             "finetune": [*A3C, "--steps", "40000"]},
 }
 
 
