@@ -5,9 +5,9 @@ each write ends in one ``OSError`` (EFBIG) and leaves nothing behind, never in a
 
 The room is the full-disk test's bathroom (32 px), rendered once; each limit is a
 ``RLIMIT_FSIZE`` of the writing process, the stand-in for a disk that fills at that byte. HDF5
-is told a failed write was done and goes on, so the limits where it crashed are rare and
-depend on the bytes written, the recipe's path among them (one in 2,000 around 40,000 for one
-path, when the file object handed HDF5's reads back zeros). The sweep runs in a child process
+is told a failed write was done and goes on, reading back what it wrote: answered with zeros
+there, it crashes, at rare limits that depend on the bytes written (the recipe's path among
+them: one limit in 2,000 around 40,000 for one path), hence a fine step. The sweep runs in a child process
 so that a crash is reported with its limit; the exit status is the number of limits that did
 not end in EFBIG (0: all clean). About 65 ms a limit on 2 cores.
 """
