@@ -113,8 +113,8 @@ class GraphBuilder(nn.Module):
 
 
 # ---------------------------------------------------------------------- TSR modules
-class TemporalLayer(nn.Module):
-    """Per-node self-attention over the L frames, then SDGCN over nodes in each frame."""
+class _AttentionThenGCN(nn.Module):
+    """The parts of a TSR layer: attention and SDGCN, each followed by a residual LayerNorm."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -122,6 +122,10 @@ class TemporalLayer(nn.Module):
         self.gcn = SDGCN(cfg.d_model)
         self.norm1 = nn.LayerNorm(cfg.d_model)
         self.norm2 = nn.LayerNorm(cfg.d_model)
+
+
+class TemporalLayer(_AttentionThenGCN):
+    """Per-node self-attention over the L frames, then SDGCN over nodes in each frame."""
 
     def forward(self, h: Tensor, key_mask: Tensor, adj: Tensor | None, need: bool) -> tuple[Tensor, Tensor | None]:
         b, t, length, n, d = h.shape  # h (B, T, L, N, d)
@@ -136,15 +140,8 @@ class TemporalLayer(nn.Module):
         return h, w
 
 
-class SpatialLayer(nn.Module):
+class SpatialLayer(_AttentionThenGCN):
     """Current graph (+ node position) queries each node's sequence, then SDGCN over nodes."""
-
-    def __init__(self, cfg: ModelConfig) -> None:
-        super().__init__()
-        self.attn = MultiHeadAttention(cfg.d_model, cfg.heads)
-        self.gcn = SDGCN(cfg.d_model)
-        self.norm1 = nn.LayerNorm(cfg.d_model)
-        self.norm2 = nn.LayerNorm(cfg.d_model)
 
     def forward(self, q: Tensor, memory: Tensor, key_mask: Tensor, adj: Tensor | None, need: bool):
         b, t, n, d = q.shape  # q (B, T, N, d); memory (B*T*N, L, d); key_mask (B*T*N, L)
