@@ -2,11 +2,12 @@
 70 %, for recipes side by side (pretraining, then A3C on the pretrained policy).
 
     python benchmarks/bench_recipe.py --dataset datasets/build/standard.h5 [--recipes old new]
-        [--seed 0] [--work runs/bench_recipe] [--test]
+        [--seed 0] [--model crg-tsr] [--work runs/bench_recipe] [--test]
 
 Each recipe is the ordinary commands (``toolkit pretrain``, ``toolkit finetune``) with the
 flags of :data:`RECIPES`; ``new`` is the commands' own defaults plus the A3C stage of the
-quick start, ``old`` the recipe they replaced. Runs go to ``WORK/RECIPE-sSEED`` and resume
+quick start, ``old`` the recipe they replaced. Runs go to ``WORK/RECIPE-sSEED`` (``WORK/RECIPE-MODEL-sSEED`` for another
+``--model``) and resume
 (a finished stage is skipped), so an interrupted benchmark continues. The clock is the runs'
 own: every pretraining row and every A3C validation row records ``elapsed``, the wall seconds
 of its stage so far (loading, sample generation, DAgger rollouts and validation included);
@@ -14,7 +15,7 @@ a threshold reached during A3C counts the whole pretraining before it. Measure o
 machine (another job on the cores slows both). ``--test`` also scores each recipe's final
 agent on the test split (3 sampled runs) — once, after the choices were made on val.
 
-Prints a table and writes ``WORK/recipes.json``.
+Prints a table and writes ``WORK/recipes-sSEED.json`` (``recipes-MODEL-sSEED.json``).
 """
 
 from __future__ import annotations
@@ -30,29 +31,31 @@ sys.path.insert(0, str(REPO))
 THRESHOLDS = (0.5, 0.6, 0.7)
 A3C = ["--freeze-extractor", "--value-warmup", "10", "--eval-every", "1000"]
 RECIPES: dict[str, dict[str, list[str]]] = {
-    # 12,000 expert trajectories x 3 epochs, 3 DAgger rounds on the whole aggregate, every val
-    # episode after every epoch; A3C 40,000 steps
-    "old": {"pretrain": ["--episodes", "12000", "--epochs", "3", "--dagger", "3", "--dagger-episodes", "4000"],
+    # before 2026-12-17: 12,000 expert trajectories x 3 epochs, 3 DAgger rounds of 4,000 rollouts
+    # on the whole aggregate, every val episode after every epoch; A3C 40,000 steps
+    "old": {"pretrain": ["--episodes", "12000", "--epochs", "3", "--dagger", "3", "--dagger-episodes", "4000",
+                         "--dagger-replay", "1000", "--val-sr-episodes", "0"],
             "finetune": [*A3C, "--steps", "40000"]},
-    # toolkit pretrain's defaults; A3C as the standard quick start runs it
+    # toolkit pretrain's defaults (6,000 trajectories x 1 epoch, 4 DAgger rounds of 2,000
+    # rollouts on their new samples plus as many replayed, val SR on 160 episodes); A3C as the
+    # standard quick start runs it
     "new": {"pretrain": [], "finetune": [*A3C, "--steps", "40000"]},
-    # a candidate for the defaults, being measured: half the expert trajectories, one epoch,
-    # four DAgger rounds on their new samples plus as many replayed, val SR on 160 episodes
-    "fast": {"pretrain": ["--episodes", "6000", "--epochs", "1", "--dagger", "4", "--dagger-episodes", "2000",
-                          "--dagger-replay", "1.0", "--val-sr-episodes", "160"],
-             "finetune": [*A3C, "--steps", "40000"]},
 }
 
 
-def run_recipe(name: str, dataset: Path, work: Path, seed: int, workers: int) -> Path:
+def run_folder(work: Path, name: str, seed: int, model: str) -> Path:
+    return work / (f"{name}-s{seed}" if model == "crg-tsr" else f"{name}-{model}-s{seed}")
+
+
+def run_recipe(name: str, dataset: Path, work: Path, seed: int, workers: int, model: str) -> Path:
     from toolkit.cli import main
 
-    folder = work / f"{name}-s{seed}"
+    folder = run_folder(work, name, seed, model)
     pre, fine = folder / "pretrain", folder / "finetune"
     if not (pre / "results.json").exists():
         resume = ["--resume"] if (pre / "last.pt").exists() else []
         code = main(["pretrain", "--dataset", str(dataset), "--out", str(pre), "--seed", str(seed), "--no-progress",
-                     *RECIPES[name]["pretrain"], *resume])
+                     "--model", model, *RECIPES[name]["pretrain"], *resume])
         if code:
             raise SystemExit(f"{name}: pretrain failed ({code})")
     if not (fine / "results.json").exists():
@@ -87,13 +90,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset", type=Path, default=REPO / "datasets/build/standard.h5")
     p.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", default="crg-tsr", help="model kind (toolkit pretrain --model)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--work", type=Path, default=REPO / "runs/bench_recipe")
     p.add_argument("--test", action="store_true", help="score each final agent on the test split (3 runs)")
     args = p.parse_args(argv)
     report = {}
     for name in args.recipes:
-        folder = run_recipe(name, args.dataset, args.work, args.seed, args.workers)
+        folder = run_recipe(name, args.dataset, args.work, args.seed, args.workers, args.model)
         points = curve(folder)
         entry = {"minutes_to": {f"{t:.0%}": minutes_to(points, t) for t in THRESHOLDS},
                  "total_minutes": points[-1][0], "best_val_sr": max(sr for _, sr, _ in points), "curve": points}
@@ -113,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | " + " | ".join(cells) + f" | {e['total_minutes']:.1f} | {100 * e['best_val_sr']:.1f} |{test}")
     from toolkit.io import write_json
 
-    write_json(args.work / "recipes.json", report)
+    write_json(run_folder(args.work, "recipes", args.seed, args.model).with_suffix(".json"), report)
     return 0
 
 

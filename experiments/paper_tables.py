@@ -40,18 +40,23 @@ from toolkit.errors import CrgnavError, report_errors
 from toolkit.io import append_jsonl, atomic_path, write_json
 from toolkit.metrics import aggregate_runs
 
-# Budgets. "cpu": what docs/results.md was measured with on 2 cores (the recipe of
-# docs/design.md, "Training": 12,000 expert trajectories, 3 epochs, 3 DAgger rounds; A3C on the
-# policy alone); "paper": the paper's scale, for a GPU cluster and days; "tiny": a check that
-# the campaign runs.
+# Budgets. "cpu": toolkit pretrain's defaults (the recipe of docs/design.md, "Training":
+# 6,000 expert trajectories, 1 epoch, 4 DAgger rounds on their new samples plus as many
+# replayed; A3C on the policy alone); "cpu-2026-12-16": the recipe the Table 1 run of
+# docs/results.md used (12,000 trajectories, 3 epochs, 3 DAgger rounds of 4,000 on the whole
+# aggregate, every val episode after every epoch); "paper": the paper's scale, for a GPU
+# cluster and days; "tiny": a check that the campaign runs.
 BUDGETS = {
     "tiny": {"pretrain": ["--episodes", "40", "--epochs", "1", "--val-episodes", "20", "--dagger", "1",
                           "--dagger-episodes", "20", "--d-model", "32", "--heads", "2", "--layers", "1",
                           "--hidden", "32", "--ffn-dim", "32", "--bc-hidden", "32", "--baseline-dim", "32"],
              "finetune_steps": 400, "eval_every": 20, "eval_episodes": 16, "eval_runs": 2},
-    "cpu": {"pretrain": ["--episodes", "12000", "--epochs", "3", "--dagger", "3"],
-            "finetune_steps": 40000, "eval_every": 1000, "eval_episodes": 0, "eval_runs": 3},
-    "paper": {"pretrain": ["--episodes", "20000", "--epochs", "3", "--dagger", "6", "--dagger-episodes", "8000"],
+    "cpu": {"pretrain": [], "finetune_steps": 40000, "eval_every": 1000, "eval_episodes": 0, "eval_runs": 3},
+    "cpu-2026-12-16": {"pretrain": ["--episodes", "12000", "--epochs", "3", "--dagger", "3", "--dagger-episodes", "4000",
+                                    "--dagger-replay", "1000", "--val-sr-episodes", "0"],
+                       "finetune_steps": 40000, "eval_every": 1000, "eval_episodes": 0, "eval_runs": 3},
+    "paper": {"pretrain": ["--episodes", "20000", "--epochs", "3", "--dagger", "6", "--dagger-episodes", "8000",
+                           "--dagger-replay", "1000", "--val-sr-episodes", "0"],
               "finetune_steps": 20_000_000, "eval_every": 10000, "eval_episodes": 0, "eval_runs": 3},
 }
 # A3C from a pre-trained model trains the policy alone (the extractor and the behaviour-cloning

@@ -33,36 +33,37 @@ class PretrainConfig:
     """output folder: log.jsonl, last.pt, best.pt, results.json"""
     trajectories: str = option("expert", choices=TRAJECTORY_KINDS)
     """training trajectories: expert paths, or random walks labelled by the expert"""
-    episodes: int = option(12000, min=1, max=10_000_000)
+    episodes: int = option(6000, min=1, max=10_000_000)
     """training trajectories (episodes) drawn from the train scenes"""
     val_episodes: int = option(200, min=1, max=1_000_000)
     """validation trajectories (expert) drawn from the val scenes"""
-    epochs: int = option(3, min=1, max=10_000)
+    epochs: int = option(1, min=1, max=10_000)
     """passes over the expert samples (round 0)"""
     loss: str = option("optimal-set", choices=LOSSES)
     """action loss: optimal-set (-log of the probability of all optimal actions) or expert
     (cross-entropy on the expert's lowest-index optimal action)"""
     goal_weight: float = option(0.5, min=0.0)
     """weight of the goal head's binary cross-entropy (with --goal-head)"""
-    dagger: int = option(3, min=0, max=1000)
+    dagger: int = option(4, min=0, max=1000)
     """DAgger rounds after the expert round: roll out the policy, label with the expert, retrain"""
-    dagger_episodes: int = option(4000, min=1, max=10_000_000)
+    dagger_episodes: int = option(2000, min=1, max=10_000_000)
     """train episodes rolled out per DAgger round"""
     dagger_epochs: int = option(1, min=1, max=10_000)
     """passes over the aggregated samples per DAgger round"""
     dagger_beta: float = option(0.5, min=0.0, max=1.0)
     """expert share of the actions in DAgger round r: beta ** r"""
-    dagger_replay: float | None = option(None, min=0.0, max=1000.0)
+    dagger_replay: float = option(1.0, min=0.0, max=1000.0)
     """a DAgger round trains on its new samples and this many times as many earlier samples
-    (expert and earlier rounds), drawn anew each round; unset: on the whole aggregate"""
+    (expert and earlier rounds), drawn anew each round; a ratio at least the aggregate's
+    (e.g. 1000) trains on the whole aggregate"""
     acting: str = option("sample", choices=ACTING_MODES)
     """how the policy acts in DAgger rollouts and in the validation SR"""
     val_sr: bool = True
     """score the val split's fixed episodes after every epoch and keep best.pt by val SR
     (--no-val-sr: by val action accuracy)"""
-    val_sr_episodes: int | None = option(None, min=1)
-    """score this many of the val episodes (spread over the rooms) after every epoch; unset:
-    all. best.pt is then scored on all of them once, at the end"""
+    val_sr_episodes: int = option(160, min=0)
+    """score this many of the val episodes (spread over the rooms) after every epoch, and
+    best.pt on all of them once at the end; 0: all of them after every epoch"""
     batch_size: int = option(64, min=1, max=1_000_000)
     """samples per optimizer step"""
     lr: float = option(3e-4, above=0.0, max=10.0)

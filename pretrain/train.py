@@ -10,7 +10,8 @@ expert trajectories, so accuracies are comparable between ``--trajectories exper
 ``random``); see ``pretrain/trajectories.py``. After the expert round (``--epochs``), each
 of ``--dagger`` rounds rolls out the current policy mixed with the expert
 (``pretrain/dagger.py``), labels the visited states with the expert's action, adds them
-to the training set and trains ``--dagger-epochs`` more on the aggregate.
+to the training set and trains ``--dagger-epochs`` more on the round's new samples plus
+``--dagger-replay`` times as many earlier ones (the whole aggregate at a large ratio).
 
 The pieces: ``pretrain/config.py`` (the flags), ``pretrain/losses.py`` (supervision, losses,
 optimizer, schedule), ``pretrain/validation.py`` (val metrics and SR), and this file, the
@@ -29,9 +30,10 @@ checkpoint, and model, Adam, scheduler and torch RNG states are restored, so the
 weights equal an uninterrupted run's (same ``--threads``). It refuses a checkpoint of
 another model config, dataset fingerprint or training config.
 
-Defaults (docs/design.md, "The recipe"): 12,000 expert trajectories, 3 epochs, 3 DAgger
-rounds of 4,000 rollouts at beta 0.5^r, peak learning rate 3e-4 (the paper's 1e-5 is far
-too slow for these budgets).
+Defaults (docs/design.md, "The recipe"): 6,000 expert trajectories, 1 epoch, 4 DAgger
+rounds of 2,000 rollouts at beta 0.5^r, each trained on its new samples plus as many
+replayed earlier ones, val SR on 160 val episodes per epoch (best.pt on all of them at the
+end), peak learning rate 3e-4 (the paper's 1e-5 is far too slow for these budgets).
 """
 
 from __future__ import annotations
@@ -75,15 +77,16 @@ def load_pretrain_dataset(path: str, features: str = "auto"):
 
 
 def round_samples(aggregate, earlier: int, rnd: int, cfg: PretrainConfig):
-    """The samples round ``rnd`` trains on: the whole ``aggregate``, or (``dagger_replay``) its
-    samples after the first ``earlier`` (the round's new ones) and ``dagger_replay`` times as
-    many of the earlier ones, drawn without replacement from seed (seed, 4, round)."""
-    if rnd == 0 or cfg.dagger_replay is None:
+    """The samples round ``rnd`` trains on: the ``aggregate``'s samples after the first
+    ``earlier`` (the round's new ones) and ``dagger_replay`` times as many of the earlier ones,
+    drawn without replacement from seed (seed, 4, round) and kept in the aggregate's order;
+    the whole aggregate when there are no more earlier ones than that (and in round 0)."""
+    new = len(aggregate) - earlier
+    if rnd == 0 or cfg.dagger_replay * new >= earlier:
         return aggregate
     from pretrain.trajectories import Samples
 
-    new = len(aggregate) - earlier
-    count = min(earlier, int(round(cfg.dagger_replay * new)))
+    count = int(round(cfg.dagger_replay * new))
     old = np.sort(np.random.default_rng([cfg.seed, 4, rnd]).choice(earlier, size=count, replace=False))
     rows = np.concatenate([old, np.arange(earlier, len(aggregate))])
     return Samples(*(a[rows] for a in (aggregate.windows, aggregate.targets, aggregate.labels, aggregate.episode)))
@@ -291,7 +294,7 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
                    "val_accuracy": round(metrics.pop("accuracy"), 5)}
             row.update({f"val_{k}": (None if v is None else round(v, 5)) for k, v in metrics.items()})
             if cfg.val_sr:
-                sr = validation_sr(model, dataset, cfg.acting, cfg.seed, cfg.val_sr_episodes)
+                sr = validation_sr(model, dataset, cfg.acting, cfg.seed, cfg.val_sr_episodes or None)
                 row.update(val_sr=round(sr["sr"], 5), val_spl=round(sr["spl"], 5))
             row.update(lr=optimizer.param_groups[0]["lr"], seconds=round(time.perf_counter() - t_epoch, 2),
                        elapsed=round(elapsed_before + time.perf_counter() - t_start, 1))
@@ -312,7 +315,7 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
             return {"interrupted_after": epoch + 1, "history": history}
 
     best_full = None
-    if cfg.val_sr and cfg.val_sr_episodes is not None and ctx.is_main:  # best.pt on every val episode
+    if cfg.val_sr and 0 < cfg.val_sr_episodes < len(dataset.episodes["val"]) and ctx.is_main:  # best.pt on all
         from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint
 
         chosen = model_from_checkpoint(load_checkpoint(run.best_path), dataset).to(device)

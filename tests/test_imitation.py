@@ -142,13 +142,13 @@ def test_beta_decays():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("replay", [None, 0.5])
+@pytest.mark.parametrize("replay", [1000.0, 0.5])
 def test_dagger_run_and_resume(synthetic_dataset, tmp_path, replay):
     cfg = tiny(synthetic_dataset, tmp_path / "whole", dagger=2, dagger_replay=replay, dagger_epochs=2)
     results = pretrain(cfg, progress=False)
     log = [json.loads(line) for line in (tmp_path / "whole" / "log.jsonl").read_text().splitlines()]
     assert [r["round"] for r in log] == [0, 1, 1, 2, 2]
-    if replay is None:  # every round trains on the whole aggregate
+    if replay > 1:  # every round trains on the whole aggregate
         assert log[0]["train_samples"] < log[1]["train_samples"] < log[3]["train_samples"]
         assert results["train_samples"] == log[-1]["train_samples"]
     else:  # the round's new samples and half as many earlier ones
@@ -206,5 +206,7 @@ def test_a_replay_round_holds_its_new_samples_and_distinct_earlier_ones():
     assert len(old) == 20 and len(set(old.tolist())) == 20
     np.testing.assert_array_equal(chosen.windows[:, 0], rows)  # rows stay whole
     np.testing.assert_array_equal(round_samples(aggregate, 40, 1, cfg).episode, rows)  # seeded
-    assert len(round_samples(aggregate, 40, 1, replace(cfg, dagger_replay=None))) == n
-    assert len(round_samples(aggregate, 5, 1, cfg)) == 50  # at most every earlier sample
+    whole = round_samples(aggregate, 40, 1, replace(cfg, dagger_replay=1000.0))
+    np.testing.assert_array_equal(whole.episode, aggregate.episode)  # a large ratio: the aggregate
+    np.testing.assert_array_equal(round_samples(aggregate, 5, 1, cfg).episode, aggregate.episode)
+    assert round_samples(aggregate, 40, 0, cfg) is aggregate  # the expert round: every sample

@@ -21,6 +21,7 @@ from toolkit.logs import scalar_tags
 from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from toolkit.models.inputs import gather, window_ids
 from toolkit.models.nav import window_heads
+from toolkit.offline.dataset import open_dataset
 from toolkit.testing import small_pretrain_config
 from toolkit.visualize import curve_series
 
@@ -104,9 +105,9 @@ def test_samples_are_seeded(synthetic):
 # ---------------------------------------------------------------------- training
 @pytest.fixture(scope="module")
 def run_dir(synthetic_dataset, tmp_path_factory):
-    """A finished 2-epoch tiny run on the synthetic dataset."""
+    """A finished 2-epoch tiny run on the synthetic dataset, val SR on 3 val episodes per epoch."""
     out = tmp_path_factory.mktemp("pretrain") / "run"
-    results = pretrain(tiny_config(synthetic_dataset, out, epochs=2), progress=False)
+    results = pretrain(tiny_config(synthetic_dataset, out, epochs=2, val_sr_episodes=3), progress=False)
     return out, results
 
 
@@ -121,6 +122,10 @@ def test_run_writes_log_checkpoints_and_results(run_dir):
     saved = json.loads((out / "results.json").read_text())
     assert saved["selected_by"] == "val_sr"
     assert saved["final"] == log[-1] and saved["best"]["val_sr"] == max(r["val_sr"] for r in log)
+    assert all(round(3 * r["val_sr"], 4) == round(3 * r["val_sr"]) for r in log)  # SR of 3 episodes
+    # best.pt, chosen on the 3, is scored once on every val episode
+    every = len(open_dataset(saved["dataset"], splits=("val",)).episodes["val"])
+    assert saved["best_val_all"]["episodes"] == every > 3
     for name in ("last.pt", "best.pt"):
         ckpt = load_torch(out / name)  # weights_only=True
         assert ckpt["kind"] == "pretrain" and ckpt["pretrain_config"]["seq_len"] == 2

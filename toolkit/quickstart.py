@@ -31,14 +31,16 @@ from toolkit.errors import CrgnavError
 # Pretraining is behaviour cloning on expert trajectories followed by DAgger rounds; A3C then
 # trains the policy (LSTM, actor, critic) alone, on top of the frozen pretrained extractor and
 # behaviour-cloning head, at toolkit finetune's --lr after a 10-update value warm-up. smoke's
-# budget keeps the whole quick start within about 5 minutes on 2 cores (README.md).
+# budget keeps the whole quick start within about 5 minutes on 2 cores (README.md); its DAgger
+# rounds train on the whole aggregate (a replay ratio above the aggregate's), as measured there.
+# standard's is toolkit pretrain's defaults (benchmarks/bench_recipe.py's "new" recipe).
 BUDGETS = {
     "smoke": {"pretrain_episodes": 3000, "pretrain_epochs": 1, "dagger": 2, "dagger_episodes": 1500,
-              "finetune_steps": 12000, "eval_every": 500, "runs": 3},
-    "standard": {"pretrain_episodes": 12000, "pretrain_epochs": 3, "dagger": 3, "dagger_episodes": 4000,
-                 "finetune_steps": 40000, "eval_every": 1000, "runs": 3},
+              "dagger_replay": 1000.0, "finetune_steps": 12000, "eval_every": 500, "runs": 3},
+    "standard": {"pretrain_episodes": 6000, "pretrain_epochs": 1, "dagger": 4, "dagger_episodes": 2000,
+                 "dagger_replay": 1.0, "finetune_steps": 40000, "eval_every": 1000, "runs": 3},
     "paper": {"pretrain_episodes": 20000, "pretrain_epochs": 3, "dagger": 6, "dagger_episodes": 8000,
-              "finetune_steps": 2_000_000, "eval_every": 10000, "runs": 3},
+              "dagger_replay": 1000.0, "finetune_steps": 2_000_000, "eval_every": 10000, "runs": 3},
 }
 
 
@@ -125,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
                             "--episodes", str(budget["pretrain_episodes"]),
                             "--epochs", str(budget["pretrain_epochs"]), "--dagger", str(budget["dagger"]),
                             "--dagger-episodes", str(budget["dagger_episodes"]),
+                            "--dagger-replay", str(budget["dagger_replay"]),
                             *(["--resume"] if (pre / "last.pt").exists() else [])])
     if not (fine / "results.json").exists():
         _stage(rl_train, ["finetune", "--dataset", str(dataset), "--init", str(pre / "best.pt"),
