@@ -117,7 +117,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | " + " | ".join(cells) + f" | {e['total_minutes']:.1f} | {100 * e['best_val_sr']:.1f} |{test}")
     from toolkit.io import write_json
 
-    write_json(run_folder(args.work, "recipes", args.seed, args.model).with_suffix(".json"), report)
+    summary = run_folder(args.work, "recipes", args.seed, args.model).with_suffix(".json")
+    earlier = json.loads(summary.read_text()) if summary.exists() else {}  # the other recipes' entries
+    write_json(summary, {**earlier, **report})
     return 0
 
 

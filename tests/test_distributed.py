@@ -89,7 +89,7 @@ def test_two_gloo_ranks_equal_one_process_and_resume(synthetic_dataset, tmp_path
     # each sample seen by one rank: every 2nd of each batch of 16; the last batch holds one
     # sample (49 = 3 x 16 + 1), so rank 1 joins that step with a weight-0 stand-in sample
     assert expert % 16 == 1 and seen == [8 * 3 + 1, 8 * 3 + 1]
-    assert sum(seen_after) == single["train_samples"]  # the DAgger round, shared between the ranks
+    assert sum(seen_after) == single["final"]["train_samples"]  # the DAgger round, shared between the ranks
 
     whole, split = load_torch(tmp_path / "one" / "last.pt"), load_torch(tmp_path / "two" / "last.pt")
     assert_same_weights(whole["model_state"], split["model_state"])
