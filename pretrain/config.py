@@ -27,9 +27,9 @@ class PretrainConfig:
     """Options of ``toolkit pretrain``, then every model field (``--model``, ``--seq-len``,
     ``--no-crg``, ...: :class:`~toolkit.models.config.ModelConfig`)."""
 
-    dataset: str = ""
+    dataset: str = option("", path=True)
     """dataset file (HDF5) with train and val scenes"""
-    out: str = "runs/pretrain"
+    out: str = option("runs/pretrain", path=True)
     """output folder: log.jsonl, last.pt, best.pt, results.json"""
     trajectories: str = option("expert", choices=TRAJECTORY_KINDS)
     """training trajectories: expert paths, or random walks labelled by the expert"""

@@ -340,7 +340,7 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
         "world_size": ctx.world_size,
         "device": str(device),
     }
-    run.write_results(results)
+    run.write_results(results, dataset)
     return results
 
 

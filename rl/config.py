@@ -34,11 +34,11 @@ VALUE_COEF = 0.5
 class FinetuneConfig:
     """Everything a fine-tuning run depends on; ``asdict`` goes into every checkpoint."""
 
-    dataset: str = ""
+    dataset: str = option("", path=True)
     """dataset file (HDF5) with train and val scenes"""
-    out: str = "runs/finetune"
+    out: str = option("runs/finetune", path=True)
     """output folder: log.jsonl, best.pt, last.pt"""
-    init: str | None = None
+    init: str | None = option(None, path=True)
     """pretrained checkpoint (toolkit pretrain): its extractor and model config are used;
     without it the model starts from scratch"""
     episodes: int | None = option(None, min=1)
@@ -71,7 +71,7 @@ class FinetuneConfig:
     value_warmup: int = option(0, min=0)
     """each worker's first N updates train the critic alone (the policy loss is off), so the
     first policy gradients use a critic that has seen returns"""
-    max_grad_norm: float = option(50.0, above=0.0)
+    grad_clip: float = option(50.0, above=0.0)
     """clip each update's gradient norm to this"""
     extractor_chunk: int = option(20, min=1, max=100_000)
     """windows per chunk of the update's extractor backward: its activations are held for
@@ -95,7 +95,7 @@ class FinetuneConfig:
     eval_every: int = option(200, min=1)
     """validate on the fixed val episodes every this many episodes"""
     eval_episodes: int | None = option(None, min=1)
-    """validate on only the first K val episodes"""
+    """validate on only K of the val episodes, spread evenly over the val rooms"""
     acting: str = option("sample", choices=ACTING_MODES)
     """how the agent acts in validation: sample (from the policy, as it is scored by
     default) or greedy"""

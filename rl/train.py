@@ -630,5 +630,5 @@ class FinetuneRun:
             "best_val_sr": trainer.best_sr, "init_val": trainer.init_val,
             "best": str(run.best_path), "last": str(run.last),
             "world_size": here.world_size, "devices": sorted(set(trainer.devices)), "all_ranks": totals,
-            "sync_rounds": 0 if sync is None else sync.rounds})
+            "sync_rounds": 0 if sync is None else sync.rounds}, trainer.dataset, {"init": cfg.init})
         return 0

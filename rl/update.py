@@ -201,7 +201,7 @@ def update(local: LocalModels, optimizer: SharedAdam, dataset, rollouts: list[Ro
     # ALGO LOGIC: hand-off: clip, then step the shared Adam on the flat local gradient (the
     # parameters' grads are views of it; those A3C gives no gradient hand over zeros, so Adam
     # leaves them exactly as they are)
-    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm, foreach=True)
+    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip, foreach=True)
     optimizer.step_with(local.host_grad())
     return {"loss": loss.total.item(), "policy_loss": loss.policy.item(), "value_loss": loss.value.item(),
             "entropy": loss.entropy.item(), "grad_norm": float(norm), "steps": sum(r.num_steps for r in rollouts),

@@ -127,8 +127,8 @@ def test_cli_episodes_limit(synthetic_dataset, tmp_path, capsys):
 
 @pytest.mark.parametrize(("args", "message"), [
     (["--dataset", "MISSING", "--split", "val", "--agent", "expert"], "dataset not found"),
-    (["--split", "dev", "--agent", "expert"], "unknown split"),
-    (["--split", "train", "--agent", "expert"], "no train episodes"),
+    (["--split", "dev", "--agent", "expert"], "--split: value must be one of val, test"),
+    (["--split", "train", "--agent", "expert"], "--split: value must be one of val, test"),
     (["--split", "val", "--agent", "nonsense"], "unknown agent"),
     (["--split", "val", "--agent", "expert", "--runs", "0"], "--runs"),
     (["--split", "val", "--agent", "expert", "--done-mask"], "--done-mask"),
@@ -472,3 +472,61 @@ def test_cli_single_run_intervals_and_records(synthetic_dataset, synthetic, tmp_
     assert main([*base, "--resamples", "0", "--json", str(out)]) == 0
     assert "% interval (" not in capsys.readouterr().out
     assert json.loads(out.read_text())["intervals"] is None
+
+
+def test_episodes_limit_spreads_over_the_rooms(synthetic):
+    for split in ("val", "test"):
+        every = split_episodes(synthetic, split)
+        some = split_episodes(synthetic, split, 2)
+        assert len(some) == 2 and set(some[:, 0]) == set(every[:, 0])  # both rooms, not the first one's two
+        assert (some[0] == every[0]).all() and (some[-1] == every[-1]).all()  # first and last, in order
+    assert len(split_episodes(synthetic, "val", 10 ** 6)) == len(synthetic.episodes["val"])
+
+
+@pytest.mark.slow  # scores two checkpoints
+def test_cli_scores_a_folder_of_checkpoints(synthetic_dataset, synthetic, tmp_path, capsys):
+    from toolkit.models.checkpoint import save_checkpoint
+
+    run = tmp_path / "run"
+    run.mkdir()
+    for name, seed in (("best", 1), ("last", 2)):
+        save_checkpoint(run / f"{name}.pt", "pretrain", small_model(synthetic, seed=seed), synthetic)
+    (run / "log.jsonl").write_text("{}\n")  # not a checkpoint: not scored
+    base = ["evaluate", "--dataset", str(synthetic_dataset), "--agent", str(run), "--episodes-limit", "2",
+            "--resamples", "10"]
+    assert main(base) == 0
+    printed = capsys.readouterr().out
+    out = run / "eval-val"
+    assert sorted(p.name for p in out.iterdir()) == ["best.json", "last.json", "summary.json", "summary.md"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert [c["checkpoint"] for c in summary["checkpoints"]] == ["best.pt", "last.pt"]
+    assert set(summary["provenance"]["checkpoints"]) == {"best", "last"}
+    for entry in summary["checkpoints"]:
+        one = json.loads((out / entry["json"]).read_text())
+        assert one["overall"] == entry["overall"] and one["overall"]["episodes"] == 2
+        assert one["agent"] == str(run / entry["checkpoint"])
+        assert one["provenance"]["checkpoints"]["agent"]["path"] == str(run / entry["checkpoint"])
+    table = (out / "summary.md").read_text()
+    assert "| best.pt | 2 " in table and "| last.pt | 2 " in table and table.strip() in printed
+
+
+def test_cli_folder_errors_are_one_line(synthetic_dataset, tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "best.pt").write_bytes(b"")
+    base = ["evaluate", "--dataset", str(synthetic_dataset), "--agent", str(tmp_path / "run")]
+    for argv, needle in ((["--agent", str(tmp_path / "empty")], "without *.pt"),
+                         (["--json", str(tmp_path / "x.json")], "--json names one result file"),
+                         (["--agent", "expert", "--out", str(tmp_path / "o")], "--out is the output folder")):
+        assert main([*base, *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+
+
+def test_cli_folder_refuses_a_foreign_checkpoint_before_scoring(synthetic_dataset, synthetic, tmp_path, capsys):
+    from toolkit.models.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "a.pt", "pretrain", _model(synthetic, seed=1), synthetic)
+    (tmp_path / "b.pt").write_bytes(b"not a checkpoint")
+    assert main(["evaluate", "--dataset", str(synthetic_dataset), "--agent", str(tmp_path)]) == 2
+    assert "b.pt" in capsys.readouterr().err and not (tmp_path / "eval-val").exists()

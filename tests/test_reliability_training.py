@@ -32,7 +32,7 @@ def one_error_line(capsys, needle: str) -> str:
     ("pretrain", "dagger_beta", "1.5", "at most 1"),
     ("finetune", "lr", "nan", "finite"),
     ("finetune", "lr", "inf", "finite"),
-    ("finetune", "max_grad_norm", "nan", "finite"),
+    ("finetune", "grad_clip", "nan", "finite"),
     ("finetune", "value_coef", "nan", "finite"),
     ("finetune", "gamma", "0.0", "greater than 0"),
     ("finetune", "hidden", "0", "at least 1"),

@@ -186,7 +186,7 @@ def test_gradient_hand_off_equals_update_by_hand(ds):
     cfg = ModelConfig.for_dataset(ds, **SMALL)
     # small max norm: clipping is exercised; chunks of 3 of the 10 windows: the chunked
     # extractor backward (several chunks, one ragged) against the whole recompute by hand
-    fcfg = FinetuneConfig(dataset="x", max_grad_norm=1.0, extractor_chunk=3)
+    fcfg = FinetuneConfig(dataset="x", grad_clip=1.0, extractor_chunk=3)
     shared = build_model(cfg, seed=0)
     reference = copy.deepcopy(shared)
     optimizer = SharedAdam(FlatParameters(shared, share=True), lr=1e-3).share_memory()

@@ -77,8 +77,9 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
                      epilog="Bad input is reported in one line (exit status 2); an unexpected internal "
                             "error too (exit status 70): --debug or CRGNAV_DEBUG=1 shows its traceback.")
     parser.add_argument("--version", action="version", version=f"crgnav {__version__}")
-    parser.add_argument("--debug", action="store_true",
-                        help="show the Python traceback of an error (also: environment variable CRGNAV_DEBUG=1)")
+    parser.add_argument("--debug", action=argparse.BooleanOptionalAction, default=None,
+                        help="show the Python traceback of an error (default: the environment variable "
+                             "CRGNAV_DEBUG=1; --no-debug overrides it)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     for name, help_text in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -100,8 +101,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    debug = args.debug or os.environ.get("CRGNAV_DEBUG", "") not in ("", "0")
-    return report_errors(f"toolkit {args.command}", lambda: int(args._run(args) or 0), debug)
+    debug = args.debug if args.debug is not None else os.environ.get("CRGNAV_DEBUG", "") not in ("", "0")
+    from toolkit.provenance import running_command
+
+    with running_command(["toolkit", *argv]):  # result files record this command line
+        return report_errors(f"toolkit {args.command}", lambda: int(args._run(args) or 0), debug)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@ import-ai2thor, ...):
 - Checks live in the field's metadata, made by :func:`option`: ``choices``, ``min``/``max``
   (inclusive), ``above`` (exclusive lower bound), ``positional`` (an argument, not a flag),
   ``repeat`` (a flag given once per value, as ``--reuse A --reuse B``), ``flag`` (the
-  flag's name when it is not the field's). Every float must be finite. The same checks run
+  flag's name when it is not the field's), ``path`` (a file or folder: ``config.toml``
+  stores it as an absolute path, so the file repeats the run from any folder). Every float
+  must be finite. The same checks run
   on flags, on ``--config`` files (:func:`dataclass_from_args`) and on configs built in code
   (:func:`check_fields`, which each config's ``validate`` calls), so a NaN learning rate or
   ``layers = 1e20`` is one error line at parse time wherever it comes from.
@@ -33,6 +35,7 @@ import functools
 import inspect
 import json
 import math
+import os
 import textwrap
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -51,12 +54,13 @@ CONFIG_FILE = "config.toml"
 def option(default: Any = dataclasses.MISSING, *, choices: Iterable | None = None, min: float | None = None,
            max: float | None = None, above: float | None = None, positional: bool = False,
            repeat: bool = False, flag: str | None = None, cli: bool = True, metavar: str | None = None,
-           default_factory: Callable[[], Any] | Any = dataclasses.MISSING) -> Any:
+           path: bool = False, default_factory: Callable[[], Any] | Any = dataclasses.MISSING) -> Any:
     """A dataclass field with checks (see the module docstring); its help is the attribute
     docstring after it. ``choices`` may be a live container (a registry dict): it is read
-    when the check runs. ``cli=False``: not a flag (a value the command computes)."""
+    when the check runs. ``cli=False``: not a flag (a value the command computes).
+    ``path``: a file or folder, saved as an absolute path in ``config.toml``."""
     metadata = {"choices": choices, "min": min, "max": max, "above": above, "positional": positional,
-                "repeat": repeat, "flag": flag, "cli": cli, "metavar": metavar}
+                "repeat": repeat, "flag": flag, "cli": cli, "metavar": metavar, "path": path}
     metadata = {k: v for k, v in metadata.items() if (v is not None and v is not False) or k == "cli"}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=metadata)
@@ -295,7 +299,7 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type,
     parser.add_argument("--config", metavar="FILE", default=None,
                         help=f"TOML file of these options by field name (a run's {CONFIG_FILE}); "
                              "flags given here override it")
-    parser.set_defaults(_required_fields=tuple(required))
+    parser.set_defaults(_required_fields=tuple(required), _config_class=cls)
 
 
 def dataclass_from_args(cls: type, args: argparse.Namespace) -> Any:
@@ -351,7 +355,8 @@ def _toml_value(value: Any) -> str:
 
 
 def config_toml(cfg: Any, title: str = "") -> str:
-    """A dataclass config as TOML text, one commented line per field."""
+    """A dataclass config as TOML text, one commented line per field; ``path`` fields as
+    absolute paths (relative to the working folder of this process)."""
     docs = field_docs(type(cfg))
     lines = [f"# {title}" if title else f"# {type(cfg).__name__}",
              f"# repeat with: --config {CONFIG_FILE} (flags given beside it override it)", ""]
@@ -359,6 +364,9 @@ def config_toml(cfg: Any, title: str = "") -> str:
         if not f.metadata.get("cli", True):
             continue
         value = getattr(cfg, f.name)
+        if f.metadata.get("path") and value:  # an absolute path: the file works from any folder
+            value = (tuple(os.path.abspath(v) for v in value) if isinstance(value, (list, tuple))
+                     else os.path.abspath(value))
         help_text = docs.get(f.name, "")
         if help_text:
             lines.append(f"# {help_text}")
@@ -372,7 +380,8 @@ def config_toml(cfg: Any, title: str = "") -> str:
 
 
 def write_config(path: str | Path, cfg: Any, title: str = "") -> Path:
-    """Write ``cfg`` as TOML (atomically); reading it back gives ``cfg`` exactly."""
+    """Write ``cfg`` as TOML (atomically); reading it back gives ``cfg`` exactly, but for
+    relative ``path`` fields, which come back absolute."""
     from toolkit.io import atomic_path
 
     path = Path(path)

@@ -307,7 +307,7 @@ class CompareConfig:
     files: tuple[str, ...] = option((), positional=True, metavar="RESULTS")
     """toolkit evaluate --json files; a comma-separated list (a.json,b.json) is one method over
     several training seeds; every group is compared with the first"""
-    json: str | None = option(None, metavar="OUT")
+    json: str | None = option(None, metavar="OUT", path=True)
     """also write the comparison as JSON to this file (atomic)"""
     resamples: int = option(RESAMPLES, min=100, max=1_000_000)
     """bootstrap resamples"""

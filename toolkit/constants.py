@@ -38,6 +38,7 @@ CATEGORY_INDEX: dict[str, int] = {name: i for i, name in enumerate(CATEGORIES)}
 ROOM_TYPES: tuple[str, ...] = ("kitchen", "living_room", "bedroom", "bathroom")
 ROOM_TYPE_INDEX: dict[str, int] = {name: i for i, name in enumerate(ROOM_TYPES)}
 SPLITS: tuple[str, ...] = ("train", "val", "test")
+EVAL_SPLITS: tuple[str, ...] = ("val", "test")  # the splits with fixed evaluation episodes
 
 # The six actions, in this order. The first five move the agent; Done ends the episode.
 ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown", "Done")

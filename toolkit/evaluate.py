@@ -28,13 +28,15 @@ training loops.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
 from toolkit.acting import ACTING_MODES, check_acting
 from toolkit.cliconfig import add_dataclass_arguments, check_fields, dataclass_from_args, option
-from toolkit.constants import SPLITS, max_episode_steps
+from toolkit.constants import EVAL_SPLITS, SPLITS, max_episode_steps
 from toolkit.errors import CrgnavError
 from toolkit.metrics import (
     EpisodeResult,
@@ -259,7 +261,12 @@ def evaluate_agent(dataset, split: str, agent, runs: int = 1, seed: int = 0,
 def json_payload(result: dict, *, agent: str, dataset_path, dataset, split: str, seed: int,
                  episodes_limit: int | None = None) -> dict:
     """What ``toolkit evaluate --json`` writes, from :func:`evaluate_agent`'s result (the
-    per-episode records last, after everything a reader looks at)."""
+    per-episode records last, after everything a reader looks at). ``"dataset"`` is the
+    file's absolute path; ``"provenance"`` (:func:`toolkit.provenance.provenance`) adds the
+    dataset's fingerprints, the agent checkpoint's sha256 (when ``agent`` is a file), crgnav's
+    version and commit, the command line and the time."""
+    from toolkit.provenance import provenance
+
     return {
         "overall": result["overall"],
         "per_room_type": result["per_room_type"],
@@ -271,11 +278,12 @@ def json_payload(result: dict, *, agent: str, dataset_path, dataset, split: str,
         "acting": result["acting"],
         "done_mask": result["done_mask"],
         "agent": agent,
-        "dataset": str(dataset_path),
+        "dataset": os.path.abspath(dataset_path),
         "dataset_fingerprint": dataset.fingerprint,
         "split": split,
         "seed": seed,
         "episodes_limit": episodes_limit,
+        "provenance": provenance(dataset, None if agent in ("random", "expert") else {"agent": agent}),
         "per_run": result["per_run"],
         "episode_records": result["episode_records"],
     }
@@ -286,20 +294,25 @@ def json_payload(result: dict, *, agent: str, dataset_path, dataset, split: str,
 class EvaluateConfig:
     """Options of ``toolkit evaluate`` (field docstrings are the ``--help`` texts)."""
 
-    dataset: str = ""
+    dataset: str = option("", path=True)
     """dataset file (HDF5)"""
     agent: str = option("", metavar="AGENT")
-    """'random', 'expert' or a checkpoint file"""
-    split: str = "val"
-    """the split whose fixed episodes are played: val or test (train has none)"""
+    """'random', 'expert', a checkpoint file, or a folder of checkpoints: every *.pt in it
+    (e.g. a run folder), one JSON each and a summary table in --out"""
+    split: str = option("val", choices=EVAL_SPLITS)
+    """the split whose fixed episodes are played (train has none)"""
     runs: int = option(1, min=1, max=1000)
     """repeat R times with seeds S..S+R-1 (a greedy checkpoint agent runs once)"""
     seed: int = option(0, min=0)
     """seed of the first run"""
-    json: str | None = option(None, metavar="OUT")
-    """also write the results as JSON to this file (atomic; it records this config too)"""
+    json: str | None = option(None, metavar="OUT", path=True)
+    """also write the results as JSON to this file (atomic; it records this config and the
+    provenance: dataset, checkpoint sha256, crgnav version and commit, command, time)"""
+    out: str | None = option(None, metavar="DIR", path=True)
+    """with a folder of checkpoints: where CHECKPOINT.json (one per checkpoint), summary.md
+    and summary.json go (default AGENT/eval-SPLIT)"""
     episodes_limit: int | None = option(None, min=1)
-    """only the first K episodes of the split (a quick look)"""
+    """play only K of the split's episodes, spread evenly over its rooms (a quick look)"""
     acting: str = option("sample", choices=ACTING_MODES)
     """checkpoint agents: sample from the policy's softmax, seeded per run, or greedy argmax
     (deterministic: one run)"""
@@ -320,21 +333,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataclass_arguments(parser, EvaluateConfig, required=("dataset", "agent"))
 
 
-def run(args: argparse.Namespace) -> int:
-    from dataclasses import asdict
+def checkpoint_folder(agent: str) -> Path | None:
+    """``--agent`` as a folder of checkpoints, or None (an agent name or a file)."""
+    if agent in ("random", "expert") or not Path(agent).is_dir():
+        return None
+    found = sorted(Path(agent).glob("*.pt"))
+    if not found:
+        raise CrgnavError(f"--agent {agent} is a folder without *.pt checkpoints")
+    return Path(agent)
 
+
+def run(args: argparse.Namespace) -> int:
     from toolkit.device import resolve_device
-    from toolkit.io import check_output_file, write_json
+    from toolkit.io import check_output_file
 
     cfg = check_fields(dataclass_from_args(EvaluateConfig, args))
     device = resolve_device(cfg.device)  # an unavailable device fails before any work
+    folder = checkpoint_folder(cfg.agent)
+    if folder is not None and cfg.json:
+        raise CrgnavError("--json names one result file; a folder of checkpoints writes one per checkpoint "
+                          "into --out")
+    if folder is None and cfg.out:
+        raise CrgnavError("--out is the output folder of a folder of checkpoints (--agent DIR); "
+                          "one agent writes --json FILE")
     if cfg.json:
         check_output_file(cfg.json, "--json")  # fail before the evaluation, not after
     dataset = _dataset(cfg.dataset, cfg.split, cfg.features)
     split_episodes(dataset, cfg.split, cfg.episodes_limit)
+    if folder is not None:
+        return evaluate_folder(cfg, folder, dataset, device)
     from toolkit.agents import load_agent
 
     agent = load_agent(cfg.agent, dataset, cfg.seed, device)
+    payload = _score(cfg, cfg.agent, agent, dataset)
+    if cfg.json:
+        from toolkit.io import write_json
+
+        write_json(cfg.json, payload)
+        print(f"wrote {cfg.json}")
+    return 0
+
+
+def _score(cfg: EvaluateConfig, name: str, agent, dataset) -> dict:
+    """Play ``agent`` as ``cfg`` says, print its table; the JSON payload of its result."""
     result = evaluate_agent(dataset, cfg.split, agent, runs=cfg.runs, seed=cfg.seed,
                             episodes_limit=cfg.episodes_limit, progress=True,
                             acting=cfg.acting, done_mask=cfg.done_mask, resamples=cfg.resamples)
@@ -345,12 +386,47 @@ def run(args: argparse.Namespace) -> int:
         mode = "acting n/a"
     else:
         mode = f"acting {result['acting']}, done mask {'on' if result['done_mask'] else 'off'}"
-    title = f"{cfg.agent} on {cfg.dataset} [{cfg.split}], {mode}, {result['runs']} run(s), seed {cfg.seed}"
+    title = f"{name} on {cfg.dataset} [{cfg.split}], {mode}, {result['runs']} run(s), seed {cfg.seed}"
     print(format_table(result, title=title))
-    if cfg.json:
-        payload = json_payload(result, agent=cfg.agent, dataset_path=cfg.dataset, dataset=dataset,
-                               split=cfg.split, seed=cfg.seed, episodes_limit=cfg.episodes_limit)
-        payload["config"] = asdict(cfg)
-        write_json(cfg.json, payload)
-        print(f"wrote {cfg.json}")
+    payload = json_payload(result, agent=name, dataset_path=cfg.dataset, dataset=dataset,
+                           split=cfg.split, seed=cfg.seed, episodes_limit=cfg.episodes_limit)
+    payload["config"] = asdict(cfg)
+    return payload
+
+
+def evaluate_folder(cfg: EvaluateConfig, folder: Path, dataset, device) -> int:
+    """Score every ``*.pt`` of ``folder`` (in name order) on the same episodes: ``OUT/NAME.json``
+    for each (as ``--json`` writes it), then ``OUT/summary.md`` (one row per checkpoint) and
+    ``OUT/summary.json`` (each one's overall metrics and intervals, the provenance with every
+    checkpoint's sha256). Every checkpoint is checked against the dataset before any is
+    scored; ``OUT`` has one writer at a time (``OUT.lock``)."""
+    from toolkit.agents import checkpoint_agent
+    from toolkit.io import atomic_path, write_json
+    from toolkit.locking import output_lock
+    from toolkit.metrics import format_comparison
+    from toolkit.provenance import provenance
+
+    checkpoints = sorted(folder.glob("*.pt"))
+    for path in checkpoints:  # a foreign or incompatible file fails here, before any output
+        checkpoint_agent(path, dataset)
+    out = Path(cfg.out) if cfg.out else folder / f"eval-{cfg.split}"
+    rows, scored = [], []
+    with output_lock(out):
+        out.mkdir(parents=True, exist_ok=True)
+        for path in checkpoints:
+            payload = _score(cfg, str(path), checkpoint_agent(path, dataset, device), dataset)
+            write_json(out / f"{path.stem}.json", payload)
+            rows.append((path.name, payload))
+            scored.append({"checkpoint": path.name, "json": f"{path.stem}.json", "runs": payload["runs"],
+                           "overall": payload["overall"], "intervals": payload["intervals"]})
+        title = f"{folder} on {cfg.dataset} [{cfg.split}]"
+        table = format_comparison(rows, title=title, extra=f"Seed {cfg.seed}.")
+        with atomic_path(out / "summary.md") as tmp:
+            tmp.write_text(table + "\n")
+        write_json(out / "summary.json", {
+            "folder": os.path.abspath(folder), "split": cfg.split, "seed": cfg.seed,
+            "episodes_limit": cfg.episodes_limit, "checkpoints": scored, "config": asdict(cfg),
+            "provenance": provenance(dataset, {p.stem: p for p in checkpoints})})
+    print("\n" + table)
+    print(f"wrote {len(checkpoints)} result files, summary.md and summary.json to {out}")
     return 0

@@ -271,6 +271,18 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
     return rows
 
 
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """The sha256 of a file's bytes (hex), read ``chunk`` bytes at a time: a checkpoint of
+    several GB never sits in memory at once."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def save_torch(path: str | os.PathLike, obj: Any) -> None:
     import torch
 

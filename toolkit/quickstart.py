@@ -51,9 +51,9 @@ class QuickstartConfig:
 
     preset: str = option("smoke", choices=tuple(BUDGETS))
     """dataset preset"""
-    out: str | None = None
+    out: str | None = option(None, path=True)
     """run folder (default runs/quickstart-PRESET); its config.toml records these options"""
-    dataset: str | None = None
+    dataset: str | None = option(None, path=True)
     """dataset file (default datasets/build/PRESET.h5)"""
     workers: int = option(default_factory=lambda: os.cpu_count() or 1, min=1)
     """processes for the build and A3C"""
@@ -157,6 +157,7 @@ def evaluate_all(dataset: Path, out: Path, agents: dict[str, str], runs: int, se
     from toolkit.io import atomic_path, write_json
     from toolkit.metrics import format_comparison
     from toolkit.offline.dataset import open_dataset
+    from toolkit.provenance import provenance
 
     print("\n== evaluate: test split, " + ", ".join(agents), flush=True)
     ds = open_dataset(dataset, splits=("test",))
@@ -169,5 +170,7 @@ def evaluate_all(dataset: Path, out: Path, agents: dict[str, str], runs: int, se
     table = format_comparison(rows, title=f"Test split of {dataset.name}", extra=f"{runs} runs per agent.")
     with atomic_path(out / "results.md") as tmp:
         tmp.write_text(table + "\n")
-    write_json(out / "results.json", {"dataset": str(dataset), "split": "test", "runs": runs, "agents": results})
+    write_json(out / "results.json", {"dataset": str(dataset), "split": "test", "runs": runs, "agents": results,
+                                      "provenance": provenance(ds, {name: spec for name, spec in agents.items()
+                                                                    if spec not in ("random", "expert")})})
     return table

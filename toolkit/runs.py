@@ -6,7 +6,7 @@
       tb/             TensorBoard scalars of the same rows (when tensorboard is installed)
       last.pt         the latest checkpoint (what ``--resume`` continues)
       best.pt         the checkpoint with the best value of the run's selection metric
-      results.json    written at the end
+      results.json    written at the end, with its provenance (toolkit/provenance.py)
 
 :class:`RunFolder` holds that policy once: :meth:`RunFolder.claim` takes ``OUT.lock`` (one
 writer per folder; under torchrun rank 0 holds it) and refuses a folder that holds a run
@@ -122,7 +122,12 @@ class RunFolder:
             self.best = row
         return better
 
-    def write_results(self, results: dict) -> None:
-        """``OUT/results.json`` (rank 0), atomically."""
+    def write_results(self, results: dict, dataset=None, checkpoints: dict | None = None) -> None:
+        """``OUT/results.json`` (rank 0), atomically, with the run's provenance
+        (:func:`toolkit.provenance.provenance`: ``dataset``, best.pt and last.pt by sha256 and
+        the other ``checkpoints`` it names, e.g. ``{"init": path}``)."""
+        from toolkit.provenance import provenance
+
         if self.main:
-            write_json(self.results_path, results)
+            inputs = {"best": self.best_path, "last": self.last, **(checkpoints or {})}
+            write_json(self.results_path, {**results, "provenance": provenance(dataset, inputs)})

@@ -281,13 +281,13 @@ class BuildDatasetConfig:
 
     preset: str = "smoke"
     """recipe: a preset of toolkit/presets (smoke, standard, standard-96, paper, ...) or a .json path"""
-    out: str | None = None
+    out: str | None = option(None, path=True)
     """output file (default: datasets/build/PRESET.h5)"""
     scenes_per_type: int | None = option(None, min=3)
     """scenes per room type, split 4:1:1 into train/val/test"""
     train_scenes: int | None = option(None, min=0, metavar="N")
     """training scenes per room type (val and test scenes stay the recipe's)"""
-    reuse: tuple[str, ...] = option((), repeat=True, metavar="FILE")
+    reuse: tuple[str, ...] = option((), repeat=True, metavar="FILE", path=True)
     """copy the scenes this build shares with FILE (built from the same recipe, any scene counts)
     instead of building them; repeatable"""
     image_size: int | None = option(None, min=32, max=512)

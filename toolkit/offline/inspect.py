@@ -219,8 +219,9 @@ def format_summary(info: dict) -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, help="dataset file (.h5)")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
-    p.add_argument("--quick", action="store_true",
+    p.add_argument("--json", action=argparse.BooleanOptionalAction, default=False,
+                   help="print one JSON object instead of the summary")
+    p.add_argument("--quick", action=argparse.BooleanOptionalAction, default=False,
                    help="skip reading the features, appearance and images (checksums and finiteness "
                         "of those are then unchecked)")
 

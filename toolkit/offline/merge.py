@@ -84,9 +84,9 @@ class MergeConfig:
     """Options of ``toolkit merge`` (field docstrings are the ``--help`` texts); the merged file
     records them in its ``merge_config`` attribute."""
 
-    inputs: tuple[str, ...] = option((), positional=True, metavar="FILE")
+    inputs: tuple[str, ...] = option((), positional=True, metavar="FILE", path=True)
     """files of one recipe to merge (shards, or builds with other scene counts)"""
-    out: str = ""
+    out: str = option("", path=True)
     """merged output file"""
     quick: bool = False
     """validate the inputs without reading their features, appearance and images"""

@@ -8,7 +8,6 @@ pooled inside the box: the same node layout as the authors' code, without a dete
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -17,6 +16,7 @@ import numpy as np
 
 from toolkit.constants import MIN_TARGET_PIXEL_FRACTION, NUM_CATEGORIES, SUCCESS_DISTANCE
 from toolkit.errors import CrgnavError
+from toolkit.io import sha256_file
 
 FEATURE_CHANNELS = 512  # ResNet18 layer4
 APPEARANCE_DIM = 256  # ResNet18 layer3: twice layer4's resolution, so boxes pool meaningfully
@@ -88,7 +88,7 @@ def load_backbone(weights: str, seed: int):
             model.load_state_dict(state)
         except Exception as exc:
             raise CrgnavError(f"{path} is not a ResNet18 state dict ({str(exc).splitlines()[0][:120]})") from None
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+        digest = sha256_file(path)[:16]
         identity = {"arch": "resnet18", "weights": "file", "path": str(path), "sha256": digest}
     model.eval()
     return model, identity

@@ -29,7 +29,7 @@ class PreviewConfig:
     """the room type"""
     seed: int = option(0, min=0)
     """scene seed"""
-    out: str = "preview.png"
+    out: str = option("preview.png", path=True)
     """output PNG path"""
     image_size: int = option(224, min=16, max=1024)
     """egocentric view size (px)"""

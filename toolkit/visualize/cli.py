@@ -16,6 +16,7 @@ from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args, opti
 from toolkit.constants import (
     ACTIONS,
     CATEGORIES,
+    EVAL_SPLITS,
     LONG_EPISODE_L_OPT,
     NUM_MOVEMENT_ACTIONS,
     ROOM_TYPES,
@@ -40,11 +41,11 @@ FIGURES: dict[str, str] = {
 class VisualizeConfig:
     """Options of ``toolkit visualize`` (``OUT/config.toml`` records them)."""
 
-    dataset: str = ""
+    dataset: str = option("", path=True)
     """dataset file (HDF5)"""
-    checkpoint: str = ""
+    checkpoint: str = option("", path=True)
     """model checkpoint (toolkit pretrain / finetune): attention figures, first agent"""
-    out: str = ""
+    out: str = option("", path=True)
     """output folder"""
     agents: str = "random,expert"
     """more agents for trajectories.png, comma-separated: 'random', 'expert' or checkpoint
@@ -52,8 +53,8 @@ class VisualizeConfig:
     curves: tuple[str, ...] = option((), metavar="[LABEL=]DIR")
     """training runs for curves.png: folders with log.jsonl (or the jsonl files), e.g.
     'with pretraining=runs/a' 'without=runs/b'"""
-    split: str = "val"
-    """val or test"""
+    split: str = option("val", choices=EVAL_SPLITS)
+    """the split whose fixed episodes are shown"""
     episodes: int = option(4, min=1, max=16)
     """episodes (map panels) in trajectories.png, one room type each"""
     steps: int = option(8, min=1, max=32)
@@ -76,8 +77,6 @@ def _open(args):
     from toolkit.evaluate import split_episodes
     from toolkit.offline.dataset import open_dataset
 
-    if args.split not in ("val", "test"):
-        raise CrgnavError(f"--split must be val or test (the splits with fixed episodes), got {args.split!r}")
     ds = open_dataset(args.dataset, splits=(args.split,), load_observations=True)
     return ds, split_episodes(ds, args.split)
 

@@ -332,9 +332,9 @@ class ExportAi2thorConfig:
     """Options of ``toolkit export-ai2thor`` (field docstrings are the ``--help`` texts); the
     export records them in its ``crgnav.json`` (``export_config``)."""
 
-    dataset: str = option("", positional=True, metavar="DATASET")
+    dataset: str = option("", positional=True, metavar="DATASET", path=True)
     """crgnav dataset file (.h5)"""
-    out: str = option("", metavar="FOLDER")
+    out: str = option("", metavar="FOLDER", path=True)
     """folder to write FloorPlan<N>/ and test_val_split/ into"""
     progress: bool = True
     """a progress bar"""

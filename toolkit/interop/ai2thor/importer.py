@@ -676,13 +676,13 @@ class ImportAi2thorConfig:
     resolve to the :class:`ImportConfig` that decides the dataset's content (:meth:`content`;
     the file's ``build_config`` attribute records it)."""
 
-    data_dir: str = option("", positional=True, metavar="DATA_DIR")
+    data_dir: str = option("", positional=True, metavar="DATA_DIR", path=True)
     """folder of FloorPlan<N> scene folders"""
-    out: str = ""
+    out: str = option("", path=True)
     """the crgnav dataset to write (.h5)"""
     scenes: tuple[str, ...] = option((), metavar="SCENE")
     """only these scenes: names (FloorPlan1), numbers (1) or ranges (1-20); default all"""
-    episodes: str | None = option(None, metavar="SPLIT_DIR")
+    episodes: str | None = option(None, metavar="SPLIT_DIR", path=True)
     """a test_val_split folder: fixed episodes from its {room}_{val,test}_22.pkl"""
     episodes_per_scene: int = option(25, min=1)
     """episodes drawn by crgnav's rule for a val/test scene without fixed ones"""
