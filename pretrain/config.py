@@ -88,9 +88,12 @@ class PretrainConfig:
     than memory) or auto (memory when they fit); also the environment variable CRGNAV_FEATURES"""
     progress: bool = True
     """progress bars"""
+    wandb: bool | None = None
+    """also log the scalars to Weights & Biases (pip install 'crgnav[wandb]'; project
+    WANDB_PROJECT, default crgnav); default: the environment variable CRGNAV_WANDB"""
 
     # fields that do not change the result beyond float rounding: a resumed run may differ in them
-    RUNTIME_FIELDS = ("dataset", "out", "resume", "force", "threads", "device", "features", "progress")
+    RUNTIME_FIELDS = ("dataset", "out", "resume", "force", "threads", "device", "features", "progress", "wandb")
 
     def validate(self) -> PretrainConfig:
         check_fields(self)

@@ -115,12 +115,13 @@ def pretrain(cfg: PretrainConfig, progress: bool | None = None, stop_after: int 
     prints and writes; every rank resumes from the same ``last.pt``.
     """
     from toolkit import distributed
+    from toolkit.logs import wandb_wanted
     from toolkit.runs import RunFolder
 
     cfg.validate()
     ctx = distributed.init(cfg.device)
     run = RunFolder(cfg.out, "pretrain", "val_sr" if cfg.val_sr else "val_accuracy",
-                    resume=cfg.resume, force=cfg.force, main=ctx.is_main)
+                    resume=cfg.resume, force=cfg.force, main=ctx.is_main, wandb=wandb_wanted(cfg.wandb))
     try:  # one run per --out (rank 0 holds it); a failed first run leaves no folder
         with run.claim():
             results = _pretrain(cfg, ctx, run, cfg.progress if progress is None else progress, stop_after)
@@ -300,13 +301,14 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
                        elapsed=round(elapsed_before + time.perf_counter() - t_start, 1))
             if ctx.distributed:
                 row.update(rank=ctx.rank, world_size=ctx.world_size)  # who wrote the row, of how many
+            row = run.row(row, epoch + 1)  # the log's schema: stage, kind "epoch", step, time first
         row = broadcast(ctx, row)
         history.append(row)
         if run.improves(row) and ctx.is_main:
             save(run.best_path, epoch + 1, row)
         if ctx.is_main:
             save(run.last, epoch + 1, row)
-        run.log(row, step=epoch + 1)  # log.jsonl; train/loss, val/sr, ... in TensorBoard (toolkit/logs.py)
+        run.log(row, step=epoch + 1)  # log.jsonl; train/loss, val/sr, ... in TensorBoard, W&B (toolkit/logs.py)
         sr_text = f"  val_sr {row['val_sr']:.3f}" if cfg.val_sr else ""
         say(f"epoch {row['epoch']:>3} (round {rnd})  train_loss {train_loss:.4f}  val_loss {row['val_loss']:.4f}  "
             f"val_acc {row['val_accuracy']:.4f}  set_acc {row['val_set_accuracy']:.4f}{sr_text}  "

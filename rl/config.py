@@ -112,6 +112,9 @@ class FinetuneConfig:
     """start afresh even if --out holds a run (overwrites it)"""
     progress: bool = True
     """progress bar"""
+    wandb: bool | None = None
+    """also log the scalars to Weights & Biases (pip install 'crgnav[wandb]'; project
+    WANDB_PROJECT, default crgnav); default: the environment variable CRGNAV_WANDB"""
     threads: int = option(0, min=0)
     """torch CPU threads of the main process (validation); 0: the cores the workers leave
     free (at least 1). Each worker computes on one thread"""

@@ -14,11 +14,13 @@ model and Adam stay in host shared memory (one host-to-device copy of the weight
 device-to-host copy of the gradient per update; :class:`rl.update.LocalModels`). It writes to
 ``--out``:
 
-- ``log.jsonl``: one ``{"kind": "train", ...}`` line every ``--log-every`` episodes (means
+- ``log.jsonl`` (the rows of every stage, ``toolkit/logs.py``: ``stage``, ``kind``, ``step``
+  = environment steps, ``time``): one ``{"kind": "train", ...}`` line every ``--log-every`` episodes (means
   since the previous line and moving averages over the last 100 episodes: reward, success
   rate, episode length, losses, entropy, gradient norm) and one ``{"kind": "val", ...}``
   line per validation; TensorBoard scalars in ``tb/`` too when ``tensorboard`` is installed
-  (``train/loss``, ``val/sr``, ``val/spl``, ...: the names of every stage, ``toolkit/logs.py``).
+  (``train/loss``, ``val/sr``, ``val/spl``, ...: the names of every stage, ``toolkit/logs.py``),
+  and in Weights & Biases with ``--wandb``.
 - ``best.pt``: the checkpoint with the highest validation SR so far (the initial model is
   validated as step 0, so ``best`` never scores below it); ``last.pt``: the latest one.
   Both are written atomically and are ``toolkit evaluate --agent`` checkpoints.
@@ -162,11 +164,11 @@ class Curves:
             if ups:
                 row[key] = _mean(ups, key)
         row.update(self.moving())
-        self.run.log(row, counters["steps"], "train")  # train/loss, ... (toolkit/logs.py)
+        self.run.log(row, counters["steps"])  # train/loss, ... (toolkit/logs.py)
         self.pending_episodes, self.pending_updates = [], []
 
     def validation(self, row: dict) -> None:
-        self.run.log(row, row["steps"], "val")  # val/sr, val/spl, ...
+        self.run.log(row, row["steps"])  # val/sr, val/spl, ...
 
 
 def _mean(rows: list[dict], key: str) -> float:
@@ -474,6 +476,7 @@ def finetune(cfg: FinetuneConfig, worker: Callable | None = None) -> int:
 
     from rl.worker import worker_main
     from toolkit import distributed
+    from toolkit.logs import wandb_wanted
     from toolkit.runs import RunFolder
 
     cfg.validate()
@@ -483,7 +486,7 @@ def finetune(cfg: FinetuneConfig, worker: Callable | None = None) -> int:
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) - cfg.workers))
     here = distributed.init("cpu")  # under torchrun: join the ranks (gloo), else the one process
     run = RunFolder(cfg.out, "finetune", "sr", resume=cfg.resume, force=cfg.force, main=here.is_main,
-                    rank=here.rank if here.distributed else None)
+                    rank=here.rank if here.distributed else None, wandb=wandb_wanted(cfg.wandb))
     try:  # one run per --out (rank 0 holds it); a failed first run leaves no folder
         with run.claim():
             return FinetuneRun(cfg, here, run, worker or worker_main).train()

@@ -130,7 +130,9 @@ def test_two_workers_then_resume_then_evaluate(synthetic_dataset, pretrained, tm
     train = [r for r in rows if r["kind"] == "train"]
     assert train and {"reward", "success", "length", "loss", "entropy", "sr_avg"} <= set(train[-1])
     assert {s[1] for s in curve_series(rows)["Success rate"]} == {"sr_avg", "sr"}  # what --curves reads
-    assert "train/loss" in scalar_tags(train[-1], "train") and "val/sr" in scalar_tags(val[-1], "val")
+    assert "train/loss" in scalar_tags(train[-1]) and "val/sr" in scalar_tags(val[-1])
+    assert all(list(r)[:4] == ["stage", "kind", "step", "time"] and r["stage"] == "finetune"
+               and r["step"] == r["steps"] for r in rows)  # toolkit/logs.py's schema
     # best.pt is the best validation's snapshot: its SR is the highest logged, and it was saved
     # at the last validation that improved on every earlier one
     best = load_checkpoint(out / "best.pt", kind="finetune")

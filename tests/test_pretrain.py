@@ -115,6 +115,8 @@ def test_run_writes_log_checkpoints_and_results(run_dir):
     out, results = run_dir
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in log] == [1, 2]
+    assert [list(r)[:4] for r in log] == [["stage", "kind", "step", "time"]] * 2  # toolkit/logs.py's schema
+    assert [(r["stage"], r["kind"], r["step"]) for r in log] == [("pretrain", "epoch", 1), ("pretrain", "epoch", 2)]
     assert set(log[0]) >= {"epoch", "train_loss", "val_loss", "val_accuracy", "lr", "seconds"}
     assert log[1]["lr"] < log[0]["lr"]  # decaying
     assert {"val_set_accuracy", "val_set_accuracy_done", "val_set_accuracy_target_in_view",
@@ -122,6 +124,8 @@ def test_run_writes_log_checkpoints_and_results(run_dir):
     saved = json.loads((out / "results.json").read_text())
     assert saved["selected_by"] == "val_sr"
     assert saved["final"] == log[-1] and saved["best"]["val_sr"] == max(r["val_sr"] for r in log)
+    assert saved["provenance"]["dataset"]["fingerprint"] == saved["dataset_fingerprint"]
+    assert set(saved["provenance"]["checkpoints"]) == {"best", "last"}
     assert all(round(3 * r["val_sr"], 4) == round(3 * r["val_sr"]) for r in log)  # SR of 3 episodes
     # best.pt, chosen on the 3, is scored once on every val episode
     every = len(open_dataset(saved["dataset"], splits=("val",)).episodes["val"])

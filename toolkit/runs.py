@@ -2,8 +2,9 @@
 
     OUT/
       config.toml     the resolved config (``--config OUT/config.toml`` repeats the run)
-      log.jsonl       one JSON row per epoch / log interval / validation
-      tb/             TensorBoard scalars of the same rows (when tensorboard is installed)
+      log.jsonl       one JSON row per epoch / log interval / validation (toolkit/logs.py: one schema)
+      tb/             TensorBoard scalars of the same rows (when tensorboard is installed;
+                      with --wandb, Weights & Biases gets them too)
       last.pt         the latest checkpoint (what ``--resume`` continues)
       best.pt         the checkpoint with the best value of the run's selection metric
       results.json    written at the end, with its provenance (toolkit/provenance.py)
@@ -24,7 +25,7 @@ from typing import Any
 
 from toolkit.errors import CrgnavError
 from toolkit.io import append_jsonl, atomic_path, ensure_writable_dir, write_json
-from toolkit.logs import tensorboard_writer, write_scalars
+from toolkit.logs import ScalarLoggers, log_row
 
 
 class RunFolder:
@@ -32,11 +33,12 @@ class RunFolder:
     (higher is better; a None or NaN value never counts as an improvement).
 
     ``main``: this process writes (rank 0); other ranks read the folder only, except their
-    own ``log.rank{R}.jsonl`` when ``rank`` is given.
+    own ``log.rank{R}.jsonl`` when ``rank`` is given. ``wandb``: rank 0 also logs the
+    scalars to Weights & Biases (:class:`toolkit.logs.ScalarLoggers`).
     """
 
     def __init__(self, out: str | Path, command: str, metric: str, *, resume: bool = False,
-                 force: bool = False, main: bool = True, rank: int | None = None) -> None:
+                 force: bool = False, main: bool = True, rank: int | None = None, wandb: bool = False) -> None:
         if resume and force:
             raise CrgnavError("--resume and --force contradict each other")
         self.out = Path(out)
@@ -47,7 +49,7 @@ class RunFolder:
         self.results_path = self.out / "results.json"
         self.log_path = self.out / ("log.jsonl" if not rank else f"log.rank{rank}.jsonl")
         self.best: dict | None = None  # the row best.pt was saved at
-        self._tb = None
+        self.scalars = ScalarLoggers(self.out, command, wandb=wandb) if main else None
 
     # -------------------------------------------------------------- lifecycle
     @contextlib.contextmanager
@@ -74,34 +76,34 @@ class RunFolder:
                               f"--force to start afresh over it, or another --out")
 
     def close(self) -> None:
-        if self._tb is not None:
-            self._tb.close()
-            self._tb = None
+        if self.scalars is not None:
+            self.scalars.close()
 
     # -------------------------------------------------------------- writing
     def write_config(self, cfg: Any) -> None:
-        """``OUT/config.toml`` (rank 0)."""
+        """``OUT/config.toml`` (rank 0); starts W&B, when asked for, with ``cfg`` as its config."""
+        from dataclasses import asdict
+
         from toolkit.cliconfig import save_run_config
 
         if self.main:
             save_run_config(self.out, cfg, f"toolkit {self.command}")
+            self.scalars.start(asdict(cfg))
 
-    @property
-    def tensorboard(self):
-        """The SummaryWriter on ``OUT/tb`` (rank 0, tensorboard installed), else None."""
-        if self._tb is None and self.main:
-            self._tb = tensorboard_writer(self.out)
-        return self._tb
+    def row(self, row: dict, step: int) -> dict:
+        """``row`` in the one log schema (:func:`toolkit.logs.log_row`), as :meth:`log` writes it."""
+        return log_row(self.command, row, step)
 
-    def log(self, row: dict, step: int | None = None, prefix: str | None = None) -> None:
-        """Append ``row`` to the log and, at ``step``, its scalars to TensorBoard
-        (:func:`toolkit.logs.write_scalars`: ``prefix``/key or the row's own train_/val_ keys)."""
+    def log(self, row: dict, step: int) -> dict:
+        """Append ``row`` (:meth:`row`) to the log and its scalars at ``step`` to TensorBoard
+        and W&B (:func:`toolkit.logs.scalar_tags`); return the row as written."""
+        row = self.row(row, step)
         if not self.main and self.log_path.name == "log.jsonl":
-            return
+            return row
         append_jsonl(self.log_path, row)
-        if step is not None and self.tensorboard is not None:
-            write_scalars(self.tensorboard, row, step, prefix)
-            self.tensorboard.flush()
+        if self.scalars is not None:
+            self.scalars.write(row, step)
+        return row
 
     def rewrite_log(self, rows: list[dict]) -> None:
         """Make the log exactly ``rows`` (a resumed run drops the rows of a lost epoch)."""

@@ -33,8 +33,8 @@ def parse_curves(items: list[str] | None) -> list[tuple[str, Path]]:
 # Panels in order; each: title, y label, the log keys to plot in order of preference (the first
 # one present per row kind; every one for "Loss"), percent. toolkit finetune writes "train" rows
 # (the moving averages sr_avg, length_avg over the last 100 episodes; loss) and "val" rows (sr);
-# toolkit pretrain writes rows without a kind, one per epoch (val_sr, val_accuracy, train_loss,
-# val_loss).
+# toolkit pretrain writes "epoch" rows (val_sr, val_accuracy, train_loss, val_loss); a row
+# without a kind is read as one.
 CURVE_PANELS = (
     ("Success rate", "success rate (%)", ("sr_avg", "sr", "val_sr"), True),
     ("Episode length", "episode length (steps)", ("length_avg",), False),
@@ -54,7 +54,8 @@ def curve_series(rows: list[dict]) -> dict[str, list[tuple[str, str, np.ndarray,
     groups: dict[str, list[dict]] = {}
     for r in rows:
         if isinstance(r, dict):
-            groups.setdefault(str(r.get("kind") or ""), []).append(r)  # "": no kind (pretrain)
+            kind = str(r.get("kind") or "")
+            groups.setdefault("" if kind == "epoch" else kind, []).append(r)  # "": pretraining epochs
     out: dict[str, list] = {}
     for kind, group in groups.items():
         x_key = next((k for k in X_KEYS if sum(_numeric(r.get(k)) for r in group) >= 1), None)
