@@ -275,3 +275,33 @@ def test_envs_of_one_process_share_one_start_pool(synthetic_dataset):
     fresh = copy.start_pool("train")
     assert [(i, [(t, a.tolist()) for t, a in p]) for i, p in fresh] == \
         [(i, [(t, a.tolist()) for t, a in p]) for i, p in ds.start_pool("train")]
+
+
+def test_spec_holds_the_path_and_the_step_limit(synthetic_dataset, synthetic):
+    env = gymnasium.make("crgnav/ObjectNav-v0", dataset=synthetic, split="val")
+    assert env.spec.kwargs["dataset"] == synthetic.path and len(repr(env.spec)) < 1000
+    assert env.spec.max_episode_steps == 100  # a living room is among the val rooms
+    assert len(repr(synthetic)) < 200 and synthetic.path in repr(synthetic)
+    assert gymnasium.make("crgnav/ObjectNav-v0", dataset=synthetic, split="train").spec.max_episode_steps == 50
+    short = gymnasium.make("crgnav/ObjectNav-v0", dataset=synthetic, split="val", max_steps=7)
+    assert short.spec.max_episode_steps == short.unwrapped.max_episode_steps == 7
+    again = gymnasium.make(env.spec)  # the spec makes the same env from the file
+    assert again.unwrapped.dataset.path == synthetic.path and again.unwrapped.split == "val"
+    envs = gymnasium.make_vec("crgnav/ObjectNav-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                              dataset=synthetic, split="val")
+    assert envs.spec.kwargs["dataset"] == synthetic.path and envs.spec.max_episode_steps == 100
+
+
+def test_render_takes_a_scale(synthetic):
+    env = OfflineNavEnv(synthetic, "val", render_mode="rgb_array")
+    env.reset(seed=0)
+    full = env.render()
+    half = env.render(scale=0.5)
+    assert half.dtype == np.uint8 and half.shape[2] == 3
+    assert abs(half.shape[0] - full.shape[0] / 2) <= 1 and abs(half.shape[1] - full.shape[1] / 2) <= 1
+    big = OfflineNavEnv(synthetic, "val", render_mode="rgb_array", render_scale=2)
+    big.reset(seed=0)
+    assert abs(big.render().shape[0] - 2 * full.shape[0]) <= 2
+    for bad in (0, -1, "2", True):
+        with pytest.raises(ValueError, match="render scale"):
+            OfflineNavEnv(synthetic, "val", render_mode="rgb_array", render_scale=bad)

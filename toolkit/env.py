@@ -23,6 +23,7 @@ same table look-ups, and ``tests/test_env.py`` checks them against each other on
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,19 @@ def describe_state(dataset: OfflineDataset, scene: int, state: int, target: int,
     x, z, rot, hor = dataset.states[state]
     return (f"{dataset.scenes[scene].scene_id} x={x:.2f} z={z:.2f} rot={int(rot)} "
             f"hor={int(hor)} target={CATEGORIES[target]} step={length}")
+
+
+def spec_with_path(spec, max_steps: int):
+    """``spec`` (a ``gymnasium.EnvSpec``) as an env keeps it: a dataset in memory in its
+    kwargs is replaced by its file's path (the spec stays data: its repr is a line, copying and
+    pickling it copy no arrays, ``gymnasium.make(spec)`` opens the file again), and
+    ``max_episode_steps`` is ``max_steps`` unless the spec sets one."""
+    if spec is None:
+        return None
+    kwargs = dict(spec.kwargs)
+    if isinstance(kwargs.get("dataset"), OfflineDataset):
+        kwargs["dataset"] = kwargs["dataset"].path
+    return dataclasses.replace(spec, kwargs=kwargs, max_episode_steps=spec.max_episode_steps or max_steps)
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -161,6 +175,13 @@ class OfflineNavEnv(gymnasium.Env):
       Done succeeds for the target, the target's instances, the path so far, the start and
       the agent with its heading; drawn by :mod:`toolkit.topdown`, well under a millisecond).
     - ``copy_observations``: ``True`` (default) returns copies; ``False`` read-only views.
+    - ``render_scale``: size of the ``rgb_array`` frames, times 40 pixels per metre (default
+      1.0); ``env.unwrapped.render(scale=s)`` draws one frame at another scale.
+
+    ## Spec
+    ``env.spec`` (set by ``gymnasium.make``) holds the dataset's path, never the arrays of a
+    dataset passed in memory, and ``env.spec.max_episode_steps`` is the longest episode's limit
+    (:attr:`max_episode_steps`); the env truncates episodes itself.
 
     ## Version history
     - v0: initial version.
@@ -175,6 +196,7 @@ class OfflineNavEnv(gymnasium.Env):
         max_steps: int | None = None,
         render_mode: str | None = None,
         copy_observations: bool = True,
+        render_scale: float = 1.0,
     ) -> None:
         if split not in SPLITS:
             raise CrgnavError(f"unknown split {split!r}; choose from {', '.join(SPLITS)}")
@@ -189,6 +211,7 @@ class OfflineNavEnv(gymnasium.Env):
         self.dataset = dataset
         self.split = split
         self.render_mode = render_mode
+        self.render_scale = render_scale
         self.copy_observations = bool(copy_observations)
         self._max_steps_override = max_steps
         self.scene_indices = dataset.scene_indices(split)
@@ -222,7 +245,29 @@ class OfflineNavEnv(gymnasium.Env):
         self._state = -1
         self._ended = True
         self._path: list[int] = []  # states visited this episode, kept for rgb_array renders
-        self._topdown = None
+        self._topdowns: dict[float, Any] = {}  # scale -> TopDown
+        if render_mode == "rgb_array":
+            self._drawer(render_scale)  # a bad scale fails here, not at the first render
+
+    _spec = None
+
+    @property
+    def spec(self):
+        """The ``gymnasium.EnvSpec`` this env was made from (None when built directly), with
+        the dataset's path and the episode limit (:func:`spec_with_path`)."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, spec) -> None:
+        self._spec = spec_with_path(spec, self.max_episode_steps)
+
+    @property
+    def max_episode_steps(self) -> int:
+        """The longest an episode of this env runs: ``max_steps`` when given, else the largest
+        per-room-type limit of the split's scenes (``constants.max_episode_steps``)."""
+        if self._max_steps_override:
+            return int(self._max_steps_override)
+        return max(max_episode_steps(self.split, self.dataset.scenes[i].room_type) for i in self.scene_indices)
 
     # ------------------------------------------------------------------ episodes
     def _sample_episode(self) -> tuple[int, int, int]:
@@ -332,7 +377,16 @@ class OfflineNavEnv(gymnasium.Env):
         """The current global state id."""
         return self._state
 
-    def render(self):
+    def _drawer(self, scale: float):
+        if scale not in self._topdowns:
+            from toolkit.topdown import TopDown
+
+            self._topdowns[scale] = TopDown(self.dataset, scale)
+        return self._topdowns[scale]
+
+    def render(self, scale: float | None = None):
+        """``ansi``: one line; ``rgb_array``: a top-down frame, ``scale`` (default
+        ``render_scale``) times 40 pixels per metre."""
         if self.render_mode == "ansi":
             if self._state < 0:
                 return "(not reset)"
@@ -340,11 +394,8 @@ class OfflineNavEnv(gymnasium.Env):
         if self.render_mode == "rgb_array":
             if self._state < 0:
                 raise RuntimeError("call reset() before render()")
-            if self._topdown is None:
-                from toolkit.topdown import TopDown
-
-                self._topdown = TopDown(self.dataset)
-            return self._topdown.frame(self._scene, self._state, self._target, self._path)
+            drawer = self._drawer(self.render_scale if scale is None else scale)
+            return drawer.frame(self._scene, self._state, self._target, self._path)
         return None
 
     def action_meanings(self) -> tuple[str, ...]:

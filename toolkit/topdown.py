@@ -35,10 +35,14 @@ COLORS = {
 
 
 class TopDown:
-    """Draws frames of one dataset's scenes: ``frame(scene, state, target, path)``."""
+    """Draws frames of one dataset's scenes: ``frame(scene, state, target, path)``, at
+    ``scale`` times ``PIXELS_PER_METRE`` pixels per metre (0.5: half as wide and high)."""
 
-    def __init__(self, dataset: OfflineDataset) -> None:
+    def __init__(self, dataset: OfflineDataset, scale: float = 1.0) -> None:
+        if isinstance(scale, bool) or not (isinstance(scale, (int, float)) and 0.05 <= scale <= 20):
+            raise ValueError(f"render scale must be a number in [0.05, 20], got {scale!r}")
         self.dataset = dataset
+        self.ppm = PIXELS_PER_METRE * float(scale)
         self._geometry_cached = lru_cache(maxsize=64)(self._geometry)
         self._static = lru_cache(maxsize=64)(self._draw_static)
 
@@ -55,8 +59,8 @@ class TopDown:
 
     def _to_px(self, scene: int, x, z) -> tuple[np.ndarray, np.ndarray]:
         _, x0, _, _, z1 = self._geometry_cached(scene)
-        col = np.round((np.asarray(x) - x0) * PIXELS_PER_METRE).astype(int)
-        row = np.round((z1 - np.asarray(z)) * PIXELS_PER_METRE).astype(int)
+        col = np.round((np.asarray(x) - x0) * self.ppm).astype(int)
+        row = np.round((z1 - np.asarray(z)) * self.ppm).astype(int)
         return row, col
 
     def _rect(self, img: np.ndarray, scene: int, x0: float, z0: float, x1: float, z1: float, color) -> None:
@@ -69,7 +73,7 @@ class TopDown:
         if len(xz) == 0:
             return
         rows, cols = self._to_px(scene, xz[:, 0], xz[:, 1])
-        r = max(1, int(radius * PIXELS_PER_METRE))
+        r = max(1, int(radius * self.ppm))
         dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
         disc = dy**2 + dx**2 <= r * r
         h, w = img.shape[:2]
@@ -80,8 +84,8 @@ class TopDown:
 
     def _draw_static(self, scene: int, target: int) -> np.ndarray:
         spec, x0, z0, x1, z1 = self._geometry_cached(scene)
-        h = int(round((z1 - z0) * PIXELS_PER_METRE)) + 1
-        w = int(round((x1 - x0) * PIXELS_PER_METRE)) + 1
+        h = int(round((z1 - z0) * self.ppm)) + 1
+        w = int(round((x1 - x0) * self.ppm)) + 1
         img = np.empty((h, w, 3), dtype=np.uint8)
         img[:] = COLORS["outside"]
         self._rect(img, scene, x0 + MARGIN, z0 + MARGIN, x1 - MARGIN, z1 - MARGIN, COLORS["floor"])

@@ -37,7 +37,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from toolkit.constants import CATEGORIES, STEP_REWARD, SUCCESS_REWARD, max_episode_steps
-from toolkit.env import OfflineNavEnv, describe_state, sample_episode, step_states
+from toolkit.env import OfflineNavEnv, describe_state, sample_episode, spec_with_path, step_states
 from toolkit.errors import CrgnavError
 from toolkit.offline.dataset import OfflineDataset
 from toolkit.topdown import TopDown
@@ -50,7 +50,8 @@ class OfflineNavVectorEnv(VectorEnv):
     """``num_envs`` :class:`~toolkit.env.OfflineNavEnv` episodes in lockstep over one dataset.
 
     Arguments are those of ``OfflineNavEnv`` (``dataset``, ``split``, ``max_steps``,
-    ``render_mode``) plus ``num_envs``. Observations are always fresh arrays (gathered by
+    ``render_mode``, ``render_scale``) plus ``num_envs``; so is the spec (the dataset's path,
+    the episode limit). Observations are always fresh arrays (gathered by
     fancy indexing); ``render()`` returns a tuple with one render per environment.
     """
 
@@ -58,17 +59,18 @@ class OfflineNavVectorEnv(VectorEnv):
                 "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, dataset: str | Path | OfflineDataset = "", split: str = "train",
-                 max_steps: int | None = None, render_mode: str | None = None) -> None:
+                 max_steps: int | None = None, render_mode: str | None = None, render_scale: float = 1.0) -> None:
         if num_envs < 1:
             raise ValueError("num_envs must be at least 1")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}")
         # one single env: the spaces, the start pool, option parsing and rendering of one episode
-        self._single = OfflineNavEnv(dataset, split, max_steps=max_steps)
+        self._single = OfflineNavEnv(dataset, split, max_steps=max_steps, render_scale=render_scale)
         ds = self.dataset = self._single.dataset
         self.split = split
         self.num_envs = int(num_envs)
         self.render_mode = render_mode
+        self.render_scale = render_scale
         self.single_observation_space = self._single.observation_space
         self.single_action_space = self._single.action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -94,6 +96,17 @@ class OfflineNavVectorEnv(VectorEnv):
         self._autoreset = np.zeros(n, dtype=bool)
         self._started = False
         self._topdown: TopDown | None = None
+
+    _spec = None
+
+    @property
+    def spec(self):
+        """As ``OfflineNavEnv.spec``: the dataset's path, not its arrays; the episode limit."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, spec) -> None:
+        self._spec = spec_with_path(spec, self._single.max_episode_steps)
 
     # ------------------------------------------------------------------ episodes
     def _begin(self, i: int, episode: tuple[int, int, int]) -> None:
@@ -190,6 +203,6 @@ class OfflineNavVectorEnv(VectorEnv):
             return tuple(describe_state(self.dataset, int(self._scene[i]), int(self._state[i]),
                                         int(self._target[i]), int(self._length[i])) for i in range(self.num_envs))
         if self._topdown is None:
-            self._topdown = TopDown(self.dataset)
+            self._topdown = TopDown(self.dataset, self.render_scale)
         return tuple(self._topdown.frame(int(self._scene[i]), int(self._state[i]), int(self._target[i]),
                                          [int(self._start[i])]) for i in range(self.num_envs))

@@ -67,6 +67,11 @@ class OfflineDataset:
     _tensors: dict = field(default_factory=dict, repr=False)  # shared-memory backing, if any
     _pools: dict = field(default_factory=dict, repr=False, compare=False)  # split -> start_pool(split)
 
+    def __repr__(self) -> str:  # a line, not the arrays
+        splits = {s.split for s in self.scenes}
+        return (f"OfflineDataset(path={self.path!r}, scenes={len(self.scenes)}, states={self.num_states}, "
+                f"splits={','.join(sp for sp in SPLITS if sp in splits)}, observations={self.features is not None})")
+
     # ------------------------------------------------------------------ queries
     @property
     def num_states(self) -> int:
