@@ -402,6 +402,22 @@ def test_a_stale_lock_is_taken_over(synthetic_dataset, tmp_path, capsys):
     assert out.exists() and not lock_path(out).exists()
 
 
+@pytest.mark.parametrize("code", [errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS])
+def test_a_file_system_without_flock_says_so(tmp_path, capsys, monkeypatch, code):
+    import fcntl
+
+    def no_locks(fd, op):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    out = tmp_path / "run"
+    assert main(["pretrain", "--dataset", str(tmp_path / "d.h5"), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not support flock" in err[0] and os.strerror(code) in err[0], err
+    assert "another crgnav process" not in err[0]
+    assert not out.exists() and not lock_path(out).exists()  # nothing left behind
+
+
 def test_the_lock_is_held_across_processes(synthetic_dataset, tmp_path):
     out = tmp_path / "merged.h5"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -503,8 +519,7 @@ def run_toolkit(args: list[str], limit: int | None = None, cwd: Path | None = No
 
 
 def _one_line(done: subprocess.CompletedProcess, command: str, needle: str) -> None:
-    # pybullet's C library prints its build time when imported: not a line of crgnav's
-    lines = [v for v in done.stderr.strip().splitlines() if not v.startswith("pybullet build time:")]
+    lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1, (done.returncode, done.stderr[-3000:])
     assert lines[0].startswith(f"toolkit {command}: error:") and needle in lines[0], lines
 

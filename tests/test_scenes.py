@@ -273,8 +273,8 @@ def test_cli_errors(argv, tmp_path, capsys):
 def test_cli_error_subprocess(tmp_path):
     r = subprocess.run([sys.executable, "-m", "toolkit", "preview-scene", "--room-type", "garage",
                         "--out", str(tmp_path / "a.png")], capture_output=True, text=True)
-    lines = [ln for ln in r.stderr.splitlines() if "pybullet build time" not in ln]
-    assert r.returncode == 2 and len(lines) == 1 and "garage" in lines[0]
+    lines = r.stderr.splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "garage" in lines[0] and r.stdout == ""
 
 
 @pytest.mark.slow
@@ -295,3 +295,29 @@ def test_depth_from_zbuffer_is_always_finite():
     assert np.isfinite(depth).all()
     assert depth[0, 0] == pytest.approx(NEAR, rel=1e-4) and depth[0, 2] == pytest.approx(FAR, rel=1e-3)
     np.testing.assert_allclose(depth[1], FAR, rtol=1e-3)  # non-finite: the far plane
+
+
+def test_c_output_is_silenced_at_the_file_descriptors(capfd):
+    import ctypes
+    import os
+
+    from toolkit.scenes.world import c_output_silenced
+
+    libc = ctypes.CDLL(None)
+    with c_output_silenced():
+        os.write(1, b"fd 1\n")
+        os.write(2, b"fd 2\n")
+        libc.printf(b"buffered C stdout\n")  # flushed to /dev/null, not after the block
+    print("after")
+    libc.printf(b"C after\n")
+    libc.fflush(None)
+    out, err = capfd.readouterr()
+    assert out == "after\nC after\n" and err == ""
+
+
+@pytest.mark.slow  # a fresh interpreter: the banner is printed on the first import only
+def test_pybullet_banner_reaches_neither_stream():
+    code = ("from toolkit.scenes.world import pybullet\n"
+            "p = pybullet(); p.disconnect(p.connect(p.DIRECT)); print('done')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert (r.returncode, r.stdout, r.stderr) == (0, "done\n", ""), r.stderr

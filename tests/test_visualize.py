@@ -190,5 +190,5 @@ def test_bad_checkpoint_subprocess(synthetic_dataset, foreign):
     r = subprocess.run([sys.executable, "-m", "toolkit", "visualize", "--dataset", str(synthetic_dataset),
                         "--checkpoint", str(foreign / "foreign.pt"), "--out", str(foreign / "figs")],
                        capture_output=True, text=True)
-    lines = [ln for ln in r.stderr.splitlines() if "pybullet build time" not in ln]
+    lines = r.stderr.splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "foreign.pt" in lines[0]

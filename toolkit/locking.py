@@ -4,11 +4,14 @@
 ``flock``-ed while the owner runs. The kernel drops the ``flock`` when the owner dies, so a
 lock file left behind by a killed process is stale by construction: the next writer takes it
 over (and says so). A live owner makes a second writer fail with one line naming its pid.
+A file system without ``flock`` (NFS mounted without locks, Lustre without ``-o flock``: the
+shared folders of docs/cluster.md may be such) is one line saying so.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
 import shutil
@@ -18,6 +21,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from toolkit.errors import CrgnavError
+
+# what flock says where the file system cannot lock: NFS without a lock manager (ENOLCK),
+# Lustre without -o flock (ENOSYS), FUSE and others (EOPNOTSUPP, EINVAL)
+NO_FLOCK = frozenset({errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EINVAL})
 
 
 def lock_path(out: str | os.PathLike) -> Path:
@@ -47,10 +54,19 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
             raise CrgnavError(f"cannot create the lock file {path}: {exc.strerror}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            owner = _owner(fd) or "unknown"
+        except OSError as exc:
+            owner = _owner(fd)
+            if exc.errno in NO_FLOCK:
+                if not owner:
+                    with contextlib.suppress(OSError):
+                        os.unlink(path)  # the empty file this open created
+                os.close(fd)
+                raise CrgnavError(f"cannot lock {path}: its file system does not support flock "
+                                  f"({exc.strerror or errno.errorcode.get(exc.errno, exc.errno)}; NFS without locks or "
+                                  f"Lustre without -o flock?): write --out to a local disk or a mount with locking, "
+                                  f"then copy it") from None
             os.close(fd)
-            raise CrgnavError(f"{out} is being written by another crgnav process ({owner}); "
+            raise CrgnavError(f"{out} is being written by another crgnav process ({owner or 'unknown'}); "
                               f"wait for it to finish or choose another --out") from None
         # the file may have been removed by its previous owner between our open and flock
         try:

@@ -1,13 +1,18 @@
 """A :class:`SceneSpec` as a PyBullet world (DIRECT mode, TinyRenderer, no display, no GPU).
 
 This is the only module that converts crgnav coordinates (x, z on the floor, height y) to
-PyBullet's z-up frame: PyBullet (x, y, z) = (x, z, height).
+PyBullet's z-up frame: PyBullet (x, y, z) = (x, z, height), and the only one that imports
+PyBullet (:func:`pybullet`), whose C library prints its build time when imported: that
+banner never reaches a command's stdout or stderr.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import os
+import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +49,49 @@ def _tiles(part: dict) -> list[dict]:
     return tiles
 
 
+def _flush_c_stdio() -> None:
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)  # C's buffered stdout, written while the fds point elsewhere
+
+
+@contextlib.contextmanager
+def c_output_silenced() -> Iterator[None]:
+    """While the body runs, what is written to file descriptors 1 and 2 (C code's stdout and
+    stderr, which ``sys.stdout`` cannot intercept) goes to /dev/null. Without usable
+    descriptors (a process without stdout) the body runs as it is."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    try:
+        saved = [os.dup(1), os.dup(2)]
+    except OSError:
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        _flush_c_stdio()
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        _flush_c_stdio()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+
+
+def pybullet():
+    """The ``pybullet`` module, imported without its build-time banner."""
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    with c_output_silenced():
+        import pybullet as p
+    return p
+
+
 def camera_vectors(rotation: float, horizon: float) -> tuple[np.ndarray, np.ndarray]:
     """Forward and up unit vectors in crgnav (x, z, height) order."""
     r, h = math.radians(rotation), math.radians(horizon)
@@ -67,12 +115,12 @@ class SceneWorld:
     """
 
     def __init__(self, spec: SceneSpec, image_size: int):
-        import pybullet as p
-
+        p = pybullet()
         self._p = p
         self.spec = spec
         self.image_size = int(image_size)
-        self.client = p.connect(p.DIRECT)
+        with c_output_silenced():  # the C library may greet a new client too
+            self.client = p.connect(p.DIRECT)
         body_instance: dict[int, int] = {}
         body_category: dict[int, int] = {}
         for part in spec.parts:
