@@ -62,6 +62,8 @@ def test_api_md_snippets_run(synthetic_dataset, synthetic, tmp_path, capsys):
     ns = run_blocks(blocks, {DOC_DATASET: str(synthetic_dataset), DOC_CHECKPOINT: str(ckpt)}, "docs/api.md")
     assert ns["ds"].num_states == synthetic.num_states
     assert ns["image"].dtype == np.uint8 and ns["image"].shape[2] == 3
+    assert abs(ns["thumbnail"].shape[0] - ns["image"].shape[0] / 2) <= 1
+    assert ns["where"]["checkpoints"]["agent"]["path"] == str(ckpt)
     assert ns["rewards"].shape == (4,)  # the vector env's batch
     assert ns["vectors"]["features"].ndim == 1
     assert 0 <= ns["result"]["overall"]["sr"] <= 1 and ns["result"]["runs"] == 2
