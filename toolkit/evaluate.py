@@ -2,6 +2,7 @@
 
     toolkit evaluate --dataset smoke.h5 --split val --agent expert --json val.json
     toolkit evaluate --dataset smoke.h5 --split val --agent best.pt --acting greedy --done-mask
+    toolkit evaluate --dataset smoke.h5 --split val --agent runs/pretrain     # every *.pt of a run
 
 All episodes of the split run in lockstep over global state ids, with the same transition
 rule as the environment (:func:`toolkit.env.step_states`), so a neural agent runs one batched
@@ -21,6 +22,9 @@ scored by SoftSPL and the distance to success at the end, per L_opt bucket too
 split's rooms and their episodes (:mod:`toolkit.stats`; ``--resamples``, seeded by ``--seed``).
 Every run's per-episode outcomes are kept (``"episode_records"``, :func:`episode_records`), so
 that ``toolkit compare`` can pair any two result files of the same episodes.
+``--agent DIR`` scores every checkpoint of a folder on the same episodes
+(:func:`evaluate_folder`: one JSON each, a summary table); every JSON records where it came
+from (``"provenance"``, :mod:`toolkit.provenance`).
 :func:`evaluate_agent` is the same evaluation as a function, for periodic validation inside
 training loops.
 """
@@ -365,17 +369,17 @@ def run(args: argparse.Namespace) -> int:
     from toolkit.agents import load_agent
 
     agent = load_agent(cfg.agent, dataset, cfg.seed, device)
-    payload = _score(cfg, cfg.agent, agent, dataset)
+    result = _score(cfg, cfg.agent, agent, dataset)
     if cfg.json:
         from toolkit.io import write_json
 
-        write_json(cfg.json, payload)
+        write_json(cfg.json, _payload(cfg, cfg.agent, result, dataset))
         print(f"wrote {cfg.json}")
     return 0
 
 
 def _score(cfg: EvaluateConfig, name: str, agent, dataset) -> dict:
-    """Play ``agent`` as ``cfg`` says, print its table; the JSON payload of its result."""
+    """Play ``agent`` as ``cfg`` says and print its table; :func:`evaluate_agent`'s result."""
     result = evaluate_agent(dataset, cfg.split, agent, runs=cfg.runs, seed=cfg.seed,
                             episodes_limit=cfg.episodes_limit, progress=True,
                             acting=cfg.acting, done_mask=cfg.done_mask, resamples=cfg.resamples)
@@ -388,6 +392,11 @@ def _score(cfg: EvaluateConfig, name: str, agent, dataset) -> dict:
         mode = f"acting {result['acting']}, done mask {'on' if result['done_mask'] else 'off'}"
     title = f"{name} on {cfg.dataset} [{cfg.split}], {mode}, {result['runs']} run(s), seed {cfg.seed}"
     print(format_table(result, title=title))
+    return result
+
+
+def _payload(cfg: EvaluateConfig, name: str, result: dict, dataset) -> dict:
+    """The JSON of one agent's result (:func:`json_payload`) with this config."""
     payload = json_payload(result, agent=name, dataset_path=cfg.dataset, dataset=dataset,
                            split=cfg.split, seed=cfg.seed, episodes_limit=cfg.episodes_limit)
     payload["config"] = asdict(cfg)
@@ -414,9 +423,10 @@ def evaluate_folder(cfg: EvaluateConfig, folder: Path, dataset, device) -> int:
     with output_lock(out):
         out.mkdir(parents=True, exist_ok=True)
         for path in checkpoints:
-            payload = _score(cfg, str(path), checkpoint_agent(path, dataset, device), dataset)
+            result = _score(cfg, str(path), checkpoint_agent(path, dataset, device), dataset)
+            payload = _payload(cfg, str(path), result, dataset)
             write_json(out / f"{path.stem}.json", payload)
-            rows.append((path.name, payload))
+            rows.append((path.name, result))
             scored.append({"checkpoint": path.name, "json": f"{path.stem}.json", "runs": payload["runs"],
                            "overall": payload["overall"], "intervals": payload["intervals"]})
         title = f"{folder} on {cfg.dataset} [{cfg.split}]"
