@@ -12,6 +12,8 @@ import pytest
 
 from toolkit.cli import main
 from toolkit.constants import (
+    CRGNAV_CITATION,
+    DATA_LICENSE,
     GRID_SIZE,
     LOOK_DOWN,
     LOOK_UP,
@@ -29,6 +31,9 @@ from toolkit.offline.graph import bfs_distances
 from toolkit.offline.inspect import inspect_file
 from toolkit.offline.presets import BuildConfig, load_preset
 
+# the fingerprint of TINY, computed before builds described their files: describing a file
+# (schema.SHARING_ATTRS, schema.DATASET_DESCRIPTIONS) must never change what it hashes
+TINY_FINGERPRINT = "a4072ea1679f1641"
 TINY = BuildConfig(preset="tiny", train_scenes=1, val_scenes=1, test_scenes=0, image_size=48,
                    size_scale=0.5, episodes_per_scene=6, room_types=("kitchen", "bathroom"))
 
@@ -84,6 +89,12 @@ def test_file_is_valid_and_self_describing(tiny):
         assert fh.attrs["format"] == "crgnav-offline"
         assert json.loads(fh.attrs["backbone"])["weights"] == "random"
         assert json.loads(fh.attrs["build_config"])["image_size"] == 48
+        # how to share it, and what each array holds, readable in h5dump or HDFView
+        assert fh.attrs["license"] == DATA_LICENSE and fh.attrs["citation"] == CRGNAV_CITATION
+        assert fh.attrs["config_fingerprint"] == TINY_FINGERPRINT == TINY.fingerprint()
+        g = fh["scenes/kitchen_val_00"]
+        assert json.loads(g["states"].attrs["columns"]) == ["x", "z", "rotation", "horizon"]
+        assert g["detections/depth"].attrs["units"] == "m" and "description" in g["episodes"].attrs
 
 
 @pytest.mark.slow  # builds the tiny dataset
@@ -308,3 +319,59 @@ def test_the_finite_check_finds_the_first_bad_state_block_by_block(monkeypatch):
     assert validate._first_non_finite_state(array) == 7
     array[1, 0, 3] = np.nan
     assert validate._first_non_finite_state(array) == 1
+
+
+def _chunks(path) -> dict:
+    """Every stored chunk of every dataset, as its raw bytes (compressed, with its checksum)."""
+    out = {}
+    with h5py.File(path, "r") as fh:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset) and obj.chunks:
+                for i in range(obj.id.get_num_chunks()):
+                    info = obj.id.get_chunk_info(i)
+                    out[(name, info.chunk_offset)] = obj.id.read_direct_chunk(info.chunk_offset)[1]
+        fh.visititems(visit)
+    return out
+
+
+def test_describing_a_file_changes_no_checksum_fingerprint_or_reader(tmp_path, monkeypatch):
+    """The same file written the way it was before files were described (no license or
+    citation, no dataset attributes) and as now: byte-identical chunks (data and fletcher32
+    checksums), identical fingerprints, identical arrays for every reader; the new file
+    has the attributes, the old one passes inspect and opens as it did."""
+    from toolkit.offline import schema
+    from toolkit.testing import write_synthetic_dataset
+
+    new = write_synthetic_dataset(tmp_path / "new.h5")
+    with monkeypatch.context() as m:
+        m.setattr(schema, "describe_scene", lambda group: None)
+        old = write_synthetic_dataset(tmp_path / "old.h5", sharing=False)
+    assert _chunks(old) == _chunks(new) and len(_chunks(new)) > 50
+    with h5py.File(old, "r") as a, h5py.File(new, "r") as b:
+        for key in ("config_fingerprint", "recipe_fingerprint", "build_config"):
+            assert a.attrs[key] == b.attrs[key]
+        assert "license" not in a.attrs and b.attrs["license"] == DATA_LICENSE
+        assert not a["scenes/kitchen_val_0/goal"].attrs and not a["scenes/kitchen_val_0/episodes"].attrs
+        goal = b["scenes/kitchen_val_0/goal"].attrs
+        assert json.loads(goal["columns"])[0] == "AlarmClock" and "Done succeeds" in goal["description"]
+    for path in (old, new):
+        assert inspect_file(path)["valid"]
+    a, b = open_dataset(old), open_dataset(new)
+    assert a.fingerprint == b.fingerprint
+    for name in ("states", "transitions", "goal", "distance", "nodes", "features", "appearance_rows"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_a_merge_describes_the_scenes_of_an_older_file_without_touching_its_data(tmp_path, monkeypatch):
+    from toolkit.offline import schema
+    from toolkit.testing import write_synthetic_dataset
+
+    with monkeypatch.context() as m:
+        m.setattr(schema, "describe_scene", lambda group: None)
+        old = write_synthetic_dataset(tmp_path / "old.h5", sharing=False)
+    assert main(["merge", str(old), "--out", str(tmp_path / "merged.h5"), "--quick"]) == 0
+    merged = tmp_path / "merged.h5"
+    assert _chunks(merged) == _chunks(old)
+    with h5py.File(merged, "r") as fh:
+        assert fh["scenes/bedroom_test_0/visibility/distance"].attrs["units"] == "m"
+        assert "license" not in fh.attrs  # an old file's terms are not invented on the way

@@ -81,6 +81,23 @@ EVAL_MAX_STEPS: dict[str, int] = {
 }
 LONG_EPISODE_L_OPT = 5  # the paper's "L_opt >= 5" subset
 
+# Sharing: what a build records as its ``license`` and ``citation`` file attributes, and what
+# the dataset and model cards repeat (``toolkit card``). A build's rooms, renders and labels
+# are made by crgnav's own code, so they carry crgnav's license (SPDX id; the Hub spells it
+# lower-case); a file built before builds recorded these has neither attribute.
+DATA_LICENSE = "MIT"
+CRGNAV_CITATION = """@software{crgnav,
+  title = {crgnav: object-goal visual navigation research on a laptop},
+  author = {{crgnav developers}},
+  note = {Procedural PyBullet rooms, offline state-graph datasets and the CRG-TSR model}
+}"""
+CRGTSR_CITATION = """@article{hu2023crgtsr,
+  title = {Building Category Graphs Representation with Spatial and Temporal Attention for Visual Navigation},
+  author = {Hu, Xiaobo and Lin, Youfang and Fan, HeHe and Wang, Shuo and Wu, Zhihao and Lv, Kai},
+  journal = {ACM Transactions on Multimedia Computing, Communications, and Applications},
+  year = {2023}
+}"""
+
 
 def state_name(x: float, z: float, rotation: int, horizon: int) -> str:
     """AI2-THOR-style state key, e.g. ``0.50|3.50|315|30``."""

@@ -202,8 +202,11 @@ def write_synthetic_dataset(
     episodes_per_scene: int = 12,
     seed: int = 0,
     scenes=SCENES,
+    sharing: bool = True,
 ) -> Path:
-    """Write the synthetic dataset to ``path`` and return it."""
+    """Write the synthetic dataset to ``path`` and return it; ``sharing``: with the license
+    and citation attributes builds write (``schema.SHARING_ATTRS``), else as files built
+    before builds recorded them."""
     path = Path(path)
     rng = np.random.default_rng(seed)
     dims = {"C": feature_shape[0], "h": feature_shape[1], "w": feature_shape[2], "Ca": appearance_dim}
@@ -234,6 +237,8 @@ def write_synthetic_dataset(
             "crgnav_version": "0.1.0",
         }
         assert set(attrs) == set(schema.FILE_ATTRS)
+        if sharing:
+            attrs.update(license=K.DATA_LICENSE, citation=K.CRGNAV_CITATION)
         for key, value in attrs.items():
             fh.attrs[key] = value
         for i, (scene_id, room_type, split, layout, objects) in enumerate(scenes):

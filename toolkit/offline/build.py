@@ -26,7 +26,7 @@ from typing import ClassVar
 import numpy as np
 
 from toolkit.cliconfig import add_dataclass_arguments, check_fields, dataclass_from_args, option
-from toolkit.constants import NUM_CATEGORIES
+from toolkit.constants import CRGNAV_CITATION, DATA_LICENSE, NUM_CATEGORIES
 from toolkit.errors import CrgnavError
 from toolkit.offline.presets import BuildConfig, load_preset, scene_plan, split_counts
 from toolkit.offline.writer import SceneData, dataset_attributes
@@ -208,7 +208,7 @@ class BuildSource:
             backbone=_backbone(cfg, self.device).identity,
             noise=noise_json(NoiseConfig(cfg.miss_prob, cfg.box_jitter, cfg.false_positive_rate)),
             config=cfg.to_dict(), config_fingerprint=cfg.fingerprint(), recipe_fingerprint=cfg.recipe_fingerprint(),
-            generator_version=str(GENERATOR_VERSION))
+            generator_version=str(GENERATOR_VERSION), license=DATA_LICENSE, citation=CRGNAV_CITATION)
 
 
 def parse_shard(spec: str | None) -> tuple[int, int]:

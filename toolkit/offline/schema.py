@@ -14,7 +14,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from toolkit.constants import NUM_CATEGORIES, NUM_MOVEMENT_ACTIONS
+from toolkit.constants import ACTIONS, CATEGORIES, NUM_CATEGORIES, NUM_MOVEMENT_ACTIONS
 from toolkit.io import interrupt_point
 from toolkit.offline.packed import pack
 
@@ -82,6 +82,43 @@ FILE_ATTRS = (
     "generator_version",
     "crgnav_version",
 )
+# How to share the file: written by builds (toolkit.constants.DATA_LICENSE, CRGNAV_CITATION),
+# absent from files built before builds recorded them and from AI2-THOR imports (whose
+# source folders keep their own terms); no reader needs them.
+SHARING_ATTRS = ("license", "citation")
+
+# What h5dump and HDFView show beside each dataset: ``description``, ``units`` (left out when
+# the values have none) and ``columns`` (JSON list: the names along the last axis). They sit
+# in the dataset's object header, outside its chunks, so no checksum covers them, and no
+# fingerprint reads them (fingerprints hash the build config): describing a file changes
+# neither. Written with every scene (:func:`write_scene`) and every copy of one
+# (``toolkit.offline.writer.copy_scene``: a merge or a build that reuses older files describes
+# their scenes too).
+_CATS = list(CATEGORIES)
+DATASET_DESCRIPTIONS: dict[str, tuple[str, str | None, list[str] | None]] = {
+    "states": ("pose of each state: position on the floor, camera rotation and horizon",
+               "m, m, degrees, degrees", ["x", "z", "rotation", "horizon"]),
+    "state_names": ("AI2-THOR key of each state, x|z|rotation|horizon", None, None),
+    "transitions": ("next state per movement action (a scene-local row of this scene); the state "
+                    "itself when the move is blocked", "state id", list(ACTIONS[:NUM_MOVEMENT_ACTIONS])),
+    "goal": ("Done succeeds at this state for the category", None, _CATS),
+    "distance": ("optimal number of actions to success including Done (1 at a goal); -1 unreachable",
+                 "actions", _CATS),
+    "features": ("backbone map of the RGB frame (ResNet18 layer4), channels x height x width", None, None),
+    "detections/boxes": ("box of the category's detection, x right and y down; zeros when absent",
+                         "fraction of the image", ["x1", "y1", "x2", "y2"]),
+    "detections/confidence": ("detector confidence (1 for the oracle); 0 when absent", None, _CATS),
+    "detections/depth": ("mean depth inside the box; 0 when absent", "m", _CATS),
+    "detections/present": ("the category is detected in this view", None, _CATS),
+    "detections/appearance": ("backbone map (ResNet18 layer3) averaged over the box, one row per present "
+                              "(state, category) pair in row-major order of detections/present", None, None),
+    "visibility/pixels": ("true visible pixels of the category's chosen instance", "pixels", _CATS),
+    "visibility/distance": ("nearest visible pixel of the chosen instance; inf when unseen", "m", _CATS),
+    "rgb": ("rendered RGB frame", None, ["red", "green", "blue"]),
+    "depth": ("rendered z-depth", "m", None),
+    EPISODES: ("fixed evaluation episodes: start state (scene-local), target category index, L_opt",
+               None, ["start", "target", "l_opt"]),
+}
 
 
 def check_scene_id(value: Any, where: str) -> str:
@@ -169,4 +206,18 @@ def write_scene(
     )
     if episodes is not None:
         create_checked(group, EPISODES, np.asarray(episodes, dtype=np.int32).reshape(-1, 3), compression)
+    describe_scene(group)
     group.attrs[COMPLETE_ATTR] = True
+
+
+def describe_scene(group: h5py.Group) -> None:
+    """Set the :data:`DATASET_DESCRIPTIONS` attributes on every dataset of a scene group."""
+    for name, (description, units, columns) in DATASET_DESCRIPTIONS.items():
+        item = group.get(name)
+        if not isinstance(item, h5py.Dataset):
+            continue
+        item.attrs["description"] = description
+        if units is not None:
+            item.attrs["units"] = units
+        if columns is not None:
+            item.attrs["columns"] = json.dumps(columns)

@@ -89,8 +89,10 @@ class SceneSource(Protocol):
 
 def dataset_attributes(*, image_size: int, feature_shape, appearance_dim: int, backbone: dict, noise: str,
                        config: dict, config_fingerprint: str, recipe_fingerprint: str,
-                       generator_version: str) -> dict[str, Any]:
-    """Every file attribute of a dataset: the constants of crgnav's task, and the source's values."""
+                       generator_version: str, license: str | None = None,
+                       citation: str | None = None) -> dict[str, Any]:
+    """Every file attribute of a dataset: the constants of crgnav's task, and the source's
+    values; ``license`` and ``citation`` (:data:`schema.SHARING_ATTRS`) when the source knows them."""
     from toolkit import __version__
     from toolkit.constants import (
         ACTIONS,
@@ -132,6 +134,7 @@ def dataset_attributes(*, image_size: int, feature_shape, appearance_dim: int, b
         "crgnav_version": __version__,
     }
     assert set(attrs) == set(schema.FILE_ATTRS)
+    attrs.update({k: v for k, v in (("license", license), ("citation", citation)) if v is not None})
     return attrs
 
 
@@ -297,11 +300,13 @@ def assemble(out: Path, attrs: dict, sources: Iterable[tuple[Path, str]]) -> Non
 
 
 def copy_scene(src, scene_id: str, scenes) -> None:
-    """Copy ``/scenes/scene_id`` of the open file ``src`` into the group ``scenes``; a schema
-    version 1 scene's dense appearance is packed and written with its checksum."""
+    """Copy ``/scenes/scene_id`` of the open file ``src`` into the group ``scenes``, its
+    datasets described (:func:`schema.describe_scene`); a schema version 1 scene's dense
+    appearance is packed and written with its checksum."""
     group = src[schema.SCENES_GROUP][scene_id]
     if int(src.attrs.get("schema_version", schema.SCHEMA_VERSION)) != 1:  # parts carry no schema version
         src.copy(group, scenes, name=scene_id)
+        schema.describe_scene(scenes[scene_id])  # a scene of a file written before datasets were described
         return
     from toolkit.offline.packed import pack
 
@@ -317,6 +322,7 @@ def copy_scene(src, scene_id: str, scenes) -> None:
             group["detections"].copy(item, detections, name=name)
     for key, value in group.attrs.items():
         dst.attrs[key] = value
+    schema.describe_scene(dst)
 
 
 def _shapes(parts: dict[str, Path], kept: dict[str, Path]) -> set[tuple[tuple[int, ...], int]]:
