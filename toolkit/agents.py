@@ -212,7 +212,8 @@ def register_agent_kind(kind: str, loader: AgentLoader) -> None:
 
 
 def checkpoint_agent(path: str | Path, dataset, device=None) -> Agent:
-    """Load a checkpoint and dispatch on its ``"kind"``. Mismatches are a CrgnavError.
+    """Load a checkpoint (or weights exported by ``toolkit export-weights``, ``.safetensors``)
+    and dispatch on its ``"kind"``. Mismatches are a CrgnavError.
 
     ``dataset`` may be any dataset with the checkpoint's observation contract
     (:func:`toolkit.models.checkpoint.check_compatible`), not only the one it was trained on.
@@ -221,9 +222,10 @@ def checkpoint_agent(path: str | Path, dataset, device=None) -> Agent:
     """
     from toolkit.io import load_torch
     from toolkit.models.checkpoint import check_compatible
+    from toolkit.models.weights import SUFFIX, load_weights
 
     path = Path(path)
-    ckpt = load_torch(path)
+    ckpt = load_weights(path) if path.suffix == SUFFIX else load_torch(path)  # exported weights, or a .pt
     if not isinstance(ckpt, dict) or "kind" not in ckpt:
         raise CrgnavError(f"{path} is not a crgnav agent checkpoint (no 'kind' key)")
     kind = ckpt["kind"]

@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "compare": "paired difference of evaluate results on the same episodes: interval, p-value, MDE",
     "pretrain": "supervised pretraining on Dijkstra expert trajectories",
     "finetune": "A3C fine-tuning over the offline graph",
+    "export-weights": "a checkpoint's model as OUT.safetensors + OUT.json (no pickle)",
     "quickstart": "the whole pipeline on a preset: build, pretrain, finetune, evaluate, figures",
     "visualize": "figures: adjacency, attention, region maps, trajectories, curves",
 }
@@ -62,6 +63,8 @@ def command_module(name: str):
         from pretrain import train as module
     elif name == "finetune":
         from rl import train as module
+    elif name == "export-weights":
+        from toolkit.models import weights as module
     elif name == "quickstart":
         from toolkit import quickstart as module
     elif name == "visualize":
