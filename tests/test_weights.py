@@ -18,6 +18,14 @@ pytest.importorskip("safetensors")
 from toolkit.models.weights import load_weights, model_from_weights  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():  # a tiny model: more threads only wait on each other
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture
 def exported(synthetic, tmp_path):
     ckpt = write_checkpoint(tmp_path / "best.pt", synthetic, kind="pretrain",

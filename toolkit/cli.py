@@ -33,6 +33,7 @@ COMMANDS: dict[str, str] = {
     "pretrain": "supervised pretraining on Dijkstra expert trajectories",
     "finetune": "A3C fine-tuning over the offline graph",
     "export-weights": "a checkpoint's model as OUT.safetensors + OUT.json (no pickle)",
+    "export-minari": "pretraining's expert (and DAgger) trajectories as a Minari offline-RL dataset",
     "quickstart": "the whole pipeline on a preset: build, pretrain, finetune, evaluate, figures",
     "visualize": "figures: adjacency, attention, region maps, trajectories, curves",
 }
@@ -65,6 +66,8 @@ def command_module(name: str):
         from rl import train as module
     elif name == "export-weights":
         from toolkit.models import weights as module
+    elif name == "export-minari":
+        from pretrain import export as module
     elif name == "quickstart":
         from toolkit import quickstart as module
     elif name == "visualize":

@@ -69,6 +69,13 @@ def step_states(
     return next_states, done, success
 
 
+def step_rewards(success: np.ndarray) -> np.ndarray:
+    """The rewards (B,) float64 of B steps: ``SUCCESS_REWARD`` for a successful Done,
+    ``STEP_REWARD`` for every other action (a failed Done included); ``OfflineNavEnv.step``
+    gives the same, one step at a time."""
+    return np.where(success, SUCCESS_REWARD, STEP_REWARD).astype(np.float64)
+
+
 def sample_episode(pool: list, rng: np.random.Generator) -> tuple[int, int, int]:
     """(scene, start, target) drawn from a start pool (``dataset.start_pool(split)``): a scene
     uniformly, a reachable target uniformly, a start uniformly (three draws from ``rng``)."""

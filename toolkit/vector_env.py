@@ -36,8 +36,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from toolkit.constants import CATEGORIES, STEP_REWARD, SUCCESS_REWARD, max_episode_steps
-from toolkit.env import OfflineNavEnv, describe_state, sample_episode, step_states
+from toolkit.constants import CATEGORIES, max_episode_steps
+from toolkit.env import OfflineNavEnv, describe_state, sample_episode, step_rewards, step_states
 from toolkit.errors import CrgnavError
 from toolkit.offline.dataset import OfflineDataset
 from toolkit.topdown import TopDown
@@ -144,7 +144,7 @@ class OfflineNavVectorEnv(VectorEnv):
         live = ~reset_now
         # the ending environments' actions are ignored (NEXT_STEP autoreset): step them as action 0
         next_state, done, success = step_states(self.dataset, self._state, np.where(live, actions, 0), self._target)
-        rewards = np.where(success, SUCCESS_REWARD, STEP_REWARD).astype(np.float64)
+        rewards = step_rewards(success)
         rewards[reset_now] = 0.0
         self._state = np.where(live, next_state, self._state)
         self._length += live
