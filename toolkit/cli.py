@@ -36,6 +36,7 @@ COMMANDS: dict[str, str] = {
     "export-minari": "pretraining's expert (and DAgger) trajectories as a Minari offline-RL dataset",
     "quickstart": "the whole pipeline on a preset: build, pretrain, finetune, evaluate, figures",
     "visualize": "figures: adjacency, attention, region maps, trajectories, curves",
+    "card": "a Hugging Face style card (YAML + markdown) of a dataset file or of a run / checkpoint",
 }
 
 
@@ -72,6 +73,8 @@ def command_module(name: str):
         from toolkit import quickstart as module
     elif name == "visualize":
         from toolkit import visualize as module
+    elif name == "card":
+        from toolkit import cards as module
     else:
         raise KeyError(name)
     return module

@@ -11,7 +11,7 @@ model and checks it against a dataset::
      "data_dims": {"feature_shape": [C, h, w], "appearance_dim": Ca, "categories": 22,
                    "actions": 6, "seq_len": L},
      "observation_contract": {...} | null, "dataset_fingerprint": str | null,
-     "crgnav_version": str, "tensors": N, "parameters": P, "sha256": of OUT.safetensors}
+     "dataset": the training dataset's path, "crgnav_version": str, "tensors": N, "parameters": P, "sha256": of OUT.safetensors}
 
 :func:`load_weights` reads the pair back as the checkpoint dict the rest of crgnav reads
 (``kind``, ``model_config``, ``model_state``, ``observation_contract``), so
@@ -87,6 +87,7 @@ def export_weights(checkpoint: str | Path, out: str | Path) -> tuple[Path, Path]
                       "categories": NUM_CATEGORIES, "actions": NUM_ACTIONS, "seq_len": cfg.seq_len},
         "observation_contract": ckpt.get("observation_contract"),
         "dataset_fingerprint": ckpt.get("dataset_fingerprint"),
+        "dataset": ckpt.get("dataset"),
         "crgnav_version": ckpt.get("crgnav_version"),
         "source": str(checkpoint),
         "tensors": len(state),
@@ -124,7 +125,7 @@ def load_weights(path: str | Path) -> dict[str, Any]:
     except Exception as exc:  # safetensors raises its own SafetensorError on a malformed file
         raise CrgnavError(f"{tensors_path} is not a readable safetensors file ({str(exc)[:120]})") from None
     ckpt = {key: info.get(key) for key in ("kind", "model_config", "observation_contract", "dataset_fingerprint",
-                                           "crgnav_version")}
+                                           "dataset", "crgnav_version")}
     ckpt["model_state"] = state
     return check_model_checkpoint(ckpt, tensors_path)
 
