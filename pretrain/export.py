@@ -258,7 +258,7 @@ def export_minari(cfg: ExportMinariConfig) -> dict:
     to_env, env_scene = _train_split_ids(dataset)
 
     with output_lock(final):
-        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.resolve().parent))
         try:
             storage = storage_class.new(tmp / "data", observation_space=observation_space,
                                         action_space=env.action_space, env_spec=env_spec, data_format="hdf5",

@@ -3,14 +3,12 @@ would; what they may overwrite."""
 
 from __future__ import annotations
 
-import json
-
 import pytest
 
 from toolkit.cards import card, front_matter, unedited_card
 from toolkit.cli import main
 from toolkit.errors import CrgnavError
-from toolkit.testing import write_checkpoint, write_synthetic_dataset
+from toolkit.testing import small_pretrain_config, write_run_folder, write_synthetic_dataset
 
 yaml = pytest.importorskip("yaml")
 
@@ -77,22 +75,11 @@ def test_a_card_never_replaces_a_file_it_did_not_write_without_force(tmp_path, c
         card(tmp_path / "d.md")
 
 
-def _run_folder(tmp_path, synthetic):
-    """A pretraining run's folder: best.pt and the results.json keys toolkit pretrain writes."""
-    run = tmp_path / "run"
-    run.mkdir()
-    write_checkpoint(run / "best.pt", synthetic, kind="pretrain")
-    (run / "results.json").write_text(json.dumps({
-        "best": {"epoch": 2, "val_accuracy": 0.61, "val_sr": 0.5, "val_spl": 0.3}, "selected_by": "val_sr",
-        "best_val_all": {"sr": 0.45, "spl": 0.28, "episodes": 24}, "dataset": "synthetic.h5"}))
-    return run
-
-
 def test_a_model_card_carries_the_run_and_evaluate_metrics_as_model_index(tmp_path, synthetic):
     from toolkit.evaluate import evaluate_agent, json_payload
     from toolkit.io import write_json
 
-    run = _run_folder(tmp_path, synthetic)
+    run = write_run_folder(tmp_path / "run", synthetic)
     result = evaluate_agent(synthetic, "test", "random", runs=2, seed=0, episodes_limit=6, resamples=0)
     write_json(tmp_path / "test.json", json_payload(result, agent="random", dataset_path="synthetic.h5",
                                                     dataset=synthetic, split="test", seed=0, episodes_limit=6))
@@ -109,12 +96,29 @@ def test_a_model_card_carries_the_run_and_evaluate_metrics_as_model_index(tmp_pa
     html = rendered(body)
     assert "<h2>Results</h2>" in html and html.count("<table>") == body.count("\n|---|") == 3
     assert "@article{hu2023crgtsr" in body and "toolkit evaluate --dataset synthetic.h5" in body
+    assert "- `best.pt`" in body and "- `results.json`" in body
 
 
 def test_a_model_card_of_exported_weights(tmp_path, synthetic):
     pytest.importorskip("safetensors")
-    run = _run_folder(tmp_path, synthetic)
+    run = write_run_folder(tmp_path / "run", synthetic)
     assert main(["export-weights", str(run / "best.pt"), str(tmp_path / "w" / "model")]) == 0
     assert main(["card", str(tmp_path / "w" / "model.safetensors")]) == 0
     meta, body = parse(tmp_path / "w" / "model.md")
     assert "model-index" not in meta and "imitation-learning" in meta["tags"] and "## Model" in body
+
+
+@pytest.mark.slow  # a pretraining run
+def test_the_card_of_a_real_pretraining_run(synthetic_dataset, tmp_path):
+    from pretrain.train import pretrain
+
+    run = tmp_path / "run"
+    results = pretrain(small_pretrain_config(synthetic_dataset, run, threads=1).validate(), progress=False)
+    assert main(["card", str(run)]) == 0
+    meta, body = parse(run / "README.md")
+    (val,) = meta["model-index"][0]["results"]
+    metrics = {m["type"]: m["value"] for m in val["metrics"]}
+    assert metrics["success_rate"] == round(results["best_val_all"]["sr"] if results["best_val_all"]
+                                            else results["best"]["val_sr"], 4)
+    assert metrics["accuracy"] == round(results["best"]["val_accuracy"], 4)
+    assert "## Training recipe" in body and "| episodes | 12 |" in body

@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
+import importlib.util
 import re
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC_DATASET = "datasets/build/smoke.h5"
 DOC_CHECKPOINT = "runs/quickstart-smoke/pretrain/best.pt"
+DOC_OUT = '"share/'  # where the sharing snippets write (a string literal's start)
 
 
-def python_blocks(doc: str) -> list[str]:
-    """The ```python blocks of a markdown file, in order."""
-    return re.findall(r"^```python\n(.*?)^```", (ROOT / doc).read_text(), flags=re.S | re.M)
+def python_blocks(doc: str, language: str = "python") -> list[str]:
+    """The ```python (or ``language``) blocks of a markdown file, in order."""
+    return re.findall(rf"^```{language}\n(.*?)^```", (ROOT / doc).read_text(), flags=re.S | re.M)
 
 
 def run_blocks(blocks: list[str], replacements: dict[str, str], doc: str) -> dict:
@@ -49,17 +52,23 @@ def test_dataset_md_plain_h5py_example(synthetic_dataset, synthetic, capsys):
     assert len(episodes) == sum(s.split != "train" for s in synthetic.scenes)
 
 
-def test_api_md_snippets_run(synthetic_dataset, synthetic, tmp_path, capsys):
+def test_api_md_snippets_run(synthetic_dataset, synthetic, tmp_path, capsys, monkeypatch):
     from toolkit.models import ModelConfig, build_model
     from toolkit.models.checkpoint import save_checkpoint
 
     ckpt = tmp_path / "best.pt"
     cfg = ModelConfig.for_dataset(synthetic, seq_len=2, hidden=32, d_model=32, ffn_dim=32, bc_hidden=32,
                                   precision="fp32")
-    save_checkpoint(ckpt, "pretrain", build_model(cfg, seed=0), synthetic)
+    model = build_model(cfg, seed=0)
+    save_checkpoint(ckpt, "pretrain", model, synthetic)
     blocks = python_blocks("docs/api.md")
-    assert len(blocks) >= 5
-    ns = run_blocks(blocks, {DOC_DATASET: str(synthetic_dataset), DOC_CHECKPOINT: str(ckpt)}, "docs/api.md")
+    assert len(blocks) >= 7
+    sharing = all(importlib.util.find_spec(x) for x in ("safetensors", "minari"))  # the optional extras
+    if not sharing:  # the sharing snippets need them: the others run all the same
+        blocks = [b for b in blocks if DOC_OUT not in b]
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))  # restored after the snippet sets its own
+    ns = run_blocks(blocks, {DOC_DATASET: str(synthetic_dataset), DOC_CHECKPOINT: str(ckpt),
+                             DOC_OUT: f'"{tmp_path}/share/'}, "docs/api.md")
     assert ns["ds"].num_states == synthetic.num_states
     assert ns["image"].dtype == np.uint8 and ns["image"].shape[2] == 3
     assert ns["rewards"].shape == (4,)  # the vector env's batch
@@ -67,9 +76,41 @@ def test_api_md_snippets_run(synthetic_dataset, synthetic, tmp_path, capsys):
     assert 0 <= ns["result"]["overall"]["sr"] <= 1 and ns["result"]["runs"] == 2
     assert ns["info"]["success"]  # the expert's episode
     assert "expert: success" in capsys.readouterr().out
+    if not sharing:
+        pytest.skip("the sharing snippets need the safetensors and minari extras (the others ran)")
+    # the cards, the weights and the Minari export
+    assert ns["dataset_card"].read_text().startswith("---\nlicense:") and "model-index" not in ns["dataset_card"].read_text()
+    assert "## Model" in ns["model_card"].read_text()
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), ns["model"].state_dict().values()))
+    assert ns["data"].total_episodes == 50 and set(ns["episode"].observations) == {"nodes", "present", "target"}
 
 
 @pytest.mark.parametrize("doc", ["docs/api.md", "docs/dataset.md"])
 def test_docs_name_the_placeholder_paths(doc):
     text = "".join(python_blocks(doc))
     assert DOC_DATASET in text  # the test substitutes these; keep them in the snippets
+
+
+def test_readme_sharing_commands_run(synthetic, tmp_path, monkeypatch):
+    """README's sharing block, line by line, in a folder laid out as the quick start leaves it
+    (the synthetic dataset as datasets/build/smoke.h5, a pretraining run folder)."""
+    import shlex
+
+    from toolkit.cli import main
+    from toolkit.testing import write_run_folder, write_synthetic_dataset
+
+    for extra in ("safetensors", "minari"):
+        pytest.importorskip(extra)
+    (block,) = [b for b in python_blocks("README.md", "bash") if "toolkit card" in b]
+    monkeypatch.chdir(tmp_path)
+    write_synthetic_dataset(Path(DOC_DATASET).parent.mkdir(parents=True) or Path(DOC_DATASET))
+    write_run_folder(Path(DOC_CHECKPOINT).parent, synthetic)
+    lines = [shlex.split(line, comments=True) for line in block.splitlines() if line.strip()]
+    assert [argv[:2] for argv in lines] == [["toolkit", "card"], ["toolkit", "card"], ["toolkit", "export-weights"],
+                                            ["toolkit", "export-minari"]]
+    for argv in lines:
+        assert main(argv[1:]) == 0, argv
+    run = Path(DOC_CHECKPOINT).parent
+    assert Path(DOC_DATASET).with_suffix(".md").is_file() and (run / "README.md").is_file()
+    assert Path("exports/crg-tsr-smoke.safetensors").is_file() and Path("exports/crg-tsr-smoke.json").is_file()
+    assert Path("datasets/minari/crgnav/smoke/expert-v0/data/metadata.json").is_file()

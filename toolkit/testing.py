@@ -279,6 +279,19 @@ def write_checkpoint(path: str | Path, dataset, kind: str = "pretrain", model=No
     return Path(path)
 
 
+def write_run_folder(out: str | Path, dataset) -> Path:
+    """A pretraining run's folder without the training: ``best.pt`` (:func:`write_checkpoint`)
+    and a ``results.json`` with the validation keys ``toolkit pretrain`` writes."""
+    from toolkit.io import write_json
+
+    out = Path(out)
+    write_checkpoint(out / "best.pt", dataset, kind="pretrain")
+    write_json(out / "results.json", {
+        "best": {"epoch": 2, "val_accuracy": 0.61, "val_sr": 0.5, "val_spl": 0.3}, "selected_by": "val_sr",
+        "best_val_all": {"sr": 0.45, "spl": 0.28, "episodes": 24}, "dataset": str(dataset.path)})
+    return out
+
+
 def tiny_recipe(**overrides):
     """A real (PyBullet) recipe of two small rooms per split at 48 px: a build of seconds."""
     from dataclasses import replace
