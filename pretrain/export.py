@@ -12,8 +12,8 @@ Needs ``minari`` (``pip install "crgnav[minari]"``).
 The trajectories, in the order of the episode ids (``metadata["crgnav"]["sources"]`` gives
 each source's range):
 
-- ``expert``: the training trajectories of ``toolkit pretrain`` (:func:`make_samples` on the
-  train scenes from seed (S, 0)). With ``--checkpoint``, the run's own: its ``--episodes``,
+- ``expert`` (``random-walks`` with ``--trajectories random``): the training trajectories of
+  ``toolkit pretrain`` (:func:`make_samples` on the train scenes from seed (S, 0)). With ``--checkpoint``, the run's own: its ``--episodes``,
   ``--seed`` and ``--trajectories``, regenerated and checked against the digest the run
   recorded; without, those of ``toolkit pretrain --episodes N --seed S --trajectories K``
   (the first N expert paths of any larger draw with the same seed).
@@ -25,7 +25,8 @@ episode of ``crgnav/ObjectNav-v0`` on the dataset's train split (the episode's e
 
 - ``observations``: the environment's dict observation at each visited state and at the
   state after the last step (``--observations`` keeps some of its keys: ``features`` and
-  ``appearance`` are 97% of the bytes, about 15 KB of a step's 16 KB at smoke's 64 px);
+  ``appearance`` are 96% of the bytes, 15.4 KB of a step's 16 KB at smoke's 64 px; Minari's
+  HDF5 storage, uncompressed, adds about 35 KB per episode);
 - ``actions``: the action taken from each state to the next: the expert's own along an
   expert path; along a random walk or a DAgger rollout, which store states and not actions,
   the movement action that leads there (the expert's label when it does; moves with the same
@@ -91,7 +92,7 @@ def expert_source(dataset, episodes: int, seed: int, kind: str, seq_len: int = 1
     from pretrain.trajectories import make_samples
 
     samples = make_samples(dataset, "train", episodes, seq_len, [seed, 0], kind)
-    return Source("expert", samples, kind == "expert")
+    return Source("expert" if kind == "expert" else "random-walks", samples, kind == "expert")
 
 
 def checkpoint_sources(dataset, path: Path, episodes: int | None) -> list[Source]:

@@ -119,36 +119,23 @@ def _hub_license(spdx: str) -> str:
 def dataset_card(path: str | Path, license: str | None = None) -> str:
     """The card of a dataset file (attributes and array shapes; no data is read)."""
     from toolkit.offline import schema
-    from toolkit.offline.dataset import check_file, complete_scene_ids, read_attrs
+    from toolkit.offline.dataset import check_file, read_attrs
 
     path = Path(path)
     with check_file(path) as fh:
         attrs = read_attrs(fh)
-        scenes, stored = [], set()
-        for scene_id in complete_scene_ids(fh):
-            g = fh[schema.SCENES_GROUP][scene_id]
-            scenes.append({"split": str(g.attrs.get("split")), "room_type": str(g.attrs.get("room_type")),
-                           "states": int(g["states"].shape[0]),
-                           "episodes": int(g[schema.EPISODES].shape[0]) if schema.EPISODES in g else 0,
-                           "bytes": _stored_bytes(g)})
-            g.visit(stored.add)
+        splits, stored = _splits(fh)
     config = _json_attr(attrs, "build_config", {})
     name = str(config.get("preset") or path.stem) if isinstance(config, dict) else path.stem
     recorded = attrs.get("license")
     spdx = license or (str(recorded) if recorded is not None else None)
     citation = str(attrs["citation"]) if "citation" in attrs else None
-    splits = {}
-    for s in sorted(scenes, key=lambda s: (SPLITS.index(s["split"]) if s["split"] in SPLITS else len(SPLITS), s["split"])):
-        row = splits.setdefault(s["split"], {"scenes": 0, "states": 0, "episodes": 0, "bytes": 0, "rooms": {}})
-        for key in ("states", "episodes", "bytes"):
-            row[key] += s[key]
-        row["scenes"] += 1
-        row["rooms"][s["room_type"]] = row["rooms"].get(s["room_type"], 0) + 1
+    imported = '"source": "ai2thor"' in str(attrs.get("build_config"))  # as toolkit inspect tells an import
     states = sum(r["states"] for r in splits.values())
     meta = {
         "license": _hub_license(spdx) if spdx else "unknown",
         "pretty_name": f"crgnav {name}",
-        "tags": [*TAGS, "hdf5", "pybullet"],
+        "tags": [*TAGS, "hdf5", "ai2thor" if imported else "pybullet"],
         "task_categories": ["reinforcement-learning", "robotics"],
         "size_categories": [next(label for limit, label in SIZE_CATEGORIES if states < limit)],
         "dataset_info": {
@@ -157,8 +144,7 @@ def dataset_card(path: str | Path, license: str | None = None) -> str:
             "dataset_size": path.stat().st_size,
         },
     }
-    rooms = ("AI2-THOR scenes imported from their offline folders" if '"source": "ai2thor"' in str(attrs.get("build_config"))
-             else "procedural PyBullet rooms")
+    rooms = "AI2-THOR scenes imported from their offline folders" if imported else "procedural PyBullet rooms"
     out = [front_matter(meta), f"\n# crgnav dataset: {_cell(name)}\n\n",
            f"An offline object-goal navigation benchmark in one HDF5 file, made with crgnav from {rooms}: "
            "every state of each room (grid cell x 8 rotations x 2 camera horizons) perceived once, "
@@ -202,6 +188,30 @@ def dataset_card(path: str | Path, license: str | None = None) -> str:
     out += ["\n## Citation\n\n", "" if citation else "The file records no citation; it was made with crgnav:\n\n",
             _code(citation or CRGNAV_CITATION, "bibtex")]
     return "".join(out)
+
+
+def _splits(fh) -> tuple[dict[str, dict], set[str]]:
+    """Per split (in SPLITS order): rooms, room types, states, episodes, stored bytes; and the
+    names of every dataset the scenes hold. Shapes and sizes only: no data is read."""
+    from toolkit.offline import schema
+    from toolkit.offline.dataset import complete_scene_ids
+
+    def empty() -> dict:
+        return {"scenes": 0, "states": 0, "episodes": 0, "bytes": 0, "rooms": {}}
+
+    splits = {split: empty() for split in SPLITS}
+    stored: set[str] = set()
+    for scene_id in complete_scene_ids(fh):
+        g = fh[schema.SCENES_GROUP][scene_id]
+        row = splits.setdefault(str(g.attrs.get("split")), empty())
+        row["scenes"] += 1
+        row["states"] += int(g["states"].shape[0])
+        row["episodes"] += int(g[schema.EPISODES].shape[0]) if schema.EPISODES in g else 0
+        row["bytes"] += _stored_bytes(g)
+        room_type = str(g.attrs.get("room_type"))
+        row["rooms"][room_type] = row["rooms"].get(room_type, 0) + 1
+        g.visit(stored.add)
+    return {split: row for split, row in splits.items() if row["scenes"]}, stored
 
 
 def _stored_bytes(group) -> int:
