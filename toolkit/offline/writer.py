@@ -306,7 +306,7 @@ def copy_scene(src, scene_id: str, scenes) -> None:
     group = src[schema.SCENES_GROUP][scene_id]
     if int(src.attrs.get("schema_version", schema.SCHEMA_VERSION)) != 1:  # parts carry no schema version
         src.copy(group, scenes, name=scene_id)
-        schema.describe_scene(scenes[scene_id])  # a scene of a file written before datasets were described
+        schema.describe_scene(scenes[scene_id])  # a source file may lack the attributes
         return
     from toolkit.offline.packed import pack
 
