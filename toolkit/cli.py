@@ -32,8 +32,11 @@ COMMANDS: dict[str, str] = {
     "compare": "paired difference of evaluate results on the same episodes: interval, p-value, MDE",
     "pretrain": "supervised pretraining on Dijkstra expert trajectories",
     "finetune": "A3C fine-tuning over the offline graph",
+    "export-weights": "a checkpoint's model as OUT.safetensors + OUT.json (no pickle)",
+    "export-minari": "pretraining's expert (and DAgger) trajectories as a Minari offline-RL dataset",
     "quickstart": "the whole pipeline on a preset: build, pretrain, finetune, evaluate, figures",
     "visualize": "figures: adjacency, attention, region maps, trajectories, curves",
+    "card": "a Hugging Face style card (YAML + markdown) of a dataset file or of a run / checkpoint",
 }
 
 
@@ -62,10 +65,16 @@ def command_module(name: str):
         from pretrain import train as module
     elif name == "finetune":
         from rl import train as module
+    elif name == "export-weights":
+        from toolkit.models import weights as module
+    elif name == "export-minari":
+        from pretrain import export as module
     elif name == "quickstart":
         from toolkit import quickstart as module
     elif name == "visualize":
         from toolkit import visualize as module
+    elif name == "card":
+        from toolkit import cards as module
     else:
         raise KeyError(name)
     return module
