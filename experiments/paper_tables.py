@@ -4,8 +4,9 @@ commands, for several seeds, written as markdown tables with mean (std) over see
     python experiments/paper_tables.py --dataset datasets/build/standard.h5 --seeds 0 1 2
 
 Tables (``--tables``, default all, in this order):
-- ``main``        Table 1: Random, Baseline (behaviour cloning; + A3C), CRG-TSR without
-                  pre-training (A3C only), pre-training only (behaviour cloning), pre-training + A3C.
+- ``main``        Table 1: Random, WE (A3C only, its own recipe: ``WE_RECIPE``), Baseline
+                  (behaviour cloning; + A3C), CRG-TSR without pre-training (A3C only),
+                  pre-training only (behaviour cloning), pre-training + A3C.
 - ``components``  Table 3: CRG / Temporal / Spatial / Region on and off.
 - ``graph``       Table 6: adjacency construction (learned CRG, distance, attention, recurrent).
 - ``seq_len``     Table 4: L in {1, 2, 4, 6, 8}.
@@ -64,6 +65,11 @@ BUDGETS = {
 # Both at toolkit finetune's --lr, the paper's 1e-4 (docs/design.md, "A3C on the policy alone")
 FINETUNE_PRETRAINED = ["--freeze-extractor", "--value-warmup", "10"]
 FINETUNE_SCRATCH: list[str] = []
+# WE's own training scheme (Wortsman et al. 2019, docs/models.md): A3C alone from scratch, the
+# plain actor-critic LSTM (no behaviour-cloning prior, no goal head, one LSTM layer of 512),
+# the current frame only, 50-step rollouts, gradient norm clipped at 100
+WE_RECIPE = ["--model", "we", "--no-bc-prior", "--no-goal-head", "--lstm-layers", "1", "--hidden", "512",
+             "--seq-len", "1", "--num-steps", "50", "--max-grad-norm", "100"]
 
 # pretraining jobs: key -> toolkit pretrain switches
 PRETRAIN: dict[str, list[str]] = {
@@ -91,6 +97,7 @@ FINETUNE: dict[str, tuple[str | None, list[str]]] = {
     "scratch": (None, ["--model", "crg-tsr"]),
     "baseline": ("baseline", []),
     "random-walks": ("random-walks", []),
+    "we": (None, WE_RECIPE),
 }
 
 
@@ -106,9 +113,11 @@ CHECK = "✓"
 PAPER_FULL = "80.0 / 0.456"  # CRG-TSR, 2M episodes after pre-training
 PAPER_SCRATCH = "79.4 / 0.462 (6M episodes)"  # CRG-TSR without pre-training
 PAPER_BASELINE = "66.2 / 0.352"  # the Baseline (also Table 3's row without any component)
+PAPER_WE = "33.0 / 0.147 (SAVN paper)"  # WE in Wortsman et al. 2019, AI2-THOR
 TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
     "main": ("Table 1: comparison of navigation models", (), [
         Row("Random", "random", paper="8.0 / 0.036"),
+        Row("WE: word embedding + image features, A3C only (Wortsman et al. 2019)", "a3c:we", paper=PAPER_WE),
         Row("Detection-only MLP, pre-training only (a reference, not in the paper)", "bc:detection"),
         Row("Baseline pre-training only (behaviour cloning)", "bc:baseline"),
         Row("Baseline (pre-training + A3C)", "a3c:baseline", paper=PAPER_BASELINE),
@@ -207,7 +216,22 @@ class Campaign:
             runs = self.budget["eval_runs"] if acting == "sample" else 1
             self._stage(f"evaluate {agent} seed {seed}" + ("" if acting == "sample" else " greedy"), [
                 "evaluate", "--dataset", str(self.dataset), "--split", "test", "--agent", spec,
-                "--seed", str(seed), "--acting", acting, "--runs", str(runs), "--json", str(path)])
+                "--seed", str(seed), "--acting", acting, "--runs", str(runs), "--json", str(path),
+                *model_switch(agent)])
+
+
+def model_switch(agent: str) -> list[str]:
+    """``--model KIND`` of the job behind ``agent`` when its switches name one: evaluate
+    imports a MODULE:CLASS kind of your own only when named (a rerun trains nothing first)."""
+    kind, _, job = agent.partition(":")
+    if kind == "bc":
+        switches = PRETRAIN[job]
+    elif kind == "a3c":
+        init_job, switches = FINETUNE[job]
+        switches = switches + (PRETRAIN[init_job] if init_job else [])
+    else:
+        return []
+    return ["--model", switches[switches.index("--model") + 1]] if "--model" in switches else []
 
 
 def eval_path(out: Path, seed: int, agent: str, acting: str = "sample") -> Path:

@@ -14,7 +14,7 @@ from toolkit.cliconfig import check_fields, option, options_of, source_values
 from toolkit.errors import CrgnavError
 from toolkit.limits import check_workers
 from toolkit.models.config import ModelConfig
-from toolkit.models.registry import MODEL_KINDS
+from toolkit.models.registry import MODEL_NAMES
 from toolkit.offline.dataset import FEATURES_MODES
 
 TRAJECTORY_KINDS = ("expert", "random")  # pretrain.trajectories.TRAJECTORY_KINDS, without its numpy import
@@ -22,7 +22,7 @@ LOSSES = ("optimal-set", "expert")
 
 
 @dataclass(frozen=True)
-@options_of(ModelConfig, choices={"variant": MODEL_KINDS})
+@options_of(ModelConfig, choices={"variant": MODEL_NAMES})
 class PretrainConfig:
     """Options of ``toolkit pretrain``, then every model field (``--model``, ``--seq-len``,
     ``--no-crg``, ...: :class:`~toolkit.models.config.ModelConfig`)."""

@@ -115,9 +115,13 @@ def pretrain(cfg: PretrainConfig, progress: bool | None = None, stop_after: int 
     prints and writes; every rank resumes from the same ``last.pt``.
     """
     from toolkit import distributed
+    from toolkit.models import ModelConfig
+    from toolkit.models.registry import import_model_kind, with_all_options
     from toolkit.runs import RunFolder
 
     cfg.validate()
+    import_model_kind(cfg.model)  # --model module:Class: the user's code, imported because it is named
+    with_all_options(ModelConfig(**cfg.model_overrides()))  # the kind's options, before anything is written
     ctx = distributed.init(cfg.device)
     run = RunFolder(cfg.out, "pretrain", "val_sr" if cfg.val_sr else "val_accuracy",
                     resume=cfg.resume, force=cfg.force, main=ctx.is_main)
@@ -145,6 +149,7 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
     from toolkit.io import load_torch
     from toolkit.models import ModelConfig, build_model
     from toolkit.models.checkpoint import check_model_checkpoint, save_checkpoint
+    from toolkit.models.registry import with_all_options
 
     t_start = time.perf_counter()  # loading and sample generation count as training time
     device, say = ctx.device, ctx.print
@@ -153,7 +158,7 @@ def _pretrain(cfg: PretrainConfig, ctx, run, progress: bool, stop_after: int | N
         torch.set_num_threads(cfg.threads)
 
     dataset = load_pretrain_dataset(cfg.dataset, cfg.features)
-    model_cfg = ModelConfig.for_dataset(dataset, **cfg.model_overrides())
+    model_cfg = with_all_options(ModelConfig.for_dataset(dataset, **cfg.model_overrides()))  # as checkpoints record it
     ckpt = None
     if cfg.resume:
         ckpt = check_model_checkpoint(load_torch(run.last), run.last)  # structure, finite weights

@@ -20,7 +20,7 @@ from toolkit.cliconfig import check_fields, option, options_of, source_values
 from toolkit.errors import CrgnavError
 from toolkit.limits import check_workers
 from toolkit.models.config import PRECISIONS, ModelConfig
-from toolkit.models.registry import MODEL_KINDS
+from toolkit.models.registry import MODEL_NAMES
 from toolkit.offline.dataset import FEATURES_MODES
 
 GAMMA = 0.99
@@ -30,7 +30,7 @@ VALUE_COEF = 0.5
 
 
 @dataclass(frozen=True)
-@options_of(ModelConfig, exclude=("precision",), overrides=True, choices={"variant": MODEL_KINDS})
+@options_of(ModelConfig, exclude=("precision",), overrides=True, choices={"variant": MODEL_NAMES})
 class FinetuneConfig:
     """Everything a fine-tuning run depends on; ``asdict`` goes into every checkpoint."""
 

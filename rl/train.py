@@ -84,14 +84,19 @@ def model_from_pretrain(path: str, dataset, arch: dict[str, Any], seed: int):
     Explicit key mapping: ``<module>.<k>`` -> ``model.<module>.<k>`` for each of those modules,
     each loaded with ``strict=True``. Any mismatch is a CrgnavError.
     """
-    from toolkit.models import ModelConfig, build_model
-    from toolkit.models.checkpoint import check_compatible, load_checkpoint
+    from dataclasses import replace
+
+    from toolkit.models import build_model
+    from toolkit.models.checkpoint import check_compatible, checkpoint_config, load_checkpoint
+    from toolkit.models.registry import with_all_options
 
     ckpt = load_checkpoint(path)
     if ckpt.get("kind") != "pretrain":
         hint = " (use --resume to continue a fine-tuning run)" if ckpt.get("kind") == "finetune" else ""
         raise CrgnavError(f"--init {path} is a {ckpt.get('kind')!r} checkpoint, expected 'pretrain'{hint}")
-    cfg = ModelConfig.from_dict(ckpt["model_config"])
+    cfg = checkpoint_config(ckpt, f"--init {path}")
+    if "options" in arch:  # the kind's options as a run records them: all of them
+        arch = {**arch, "options": with_all_options(replace(cfg, **arch)).options}
     wrong = {k: (getattr(cfg, k), v) for k, v in arch.items() if getattr(cfg, k) != v}
     if wrong:
         pairs = ", ".join(f"{k}={have!r} (asked {want!r})" for k, (have, want) in wrong.items())
@@ -474,9 +479,12 @@ def finetune(cfg: FinetuneConfig, worker: Callable | None = None) -> int:
 
     from rl.worker import worker_main
     from toolkit import distributed
+    from toolkit.models.registry import import_model_kind
     from toolkit.runs import RunFolder
 
     cfg.validate()
+    if cfg.model is not None:  # --model module:Class: the user's code, imported because it is named
+        import_model_kind(cfg.model)
     # one thread in the main process: the workers own the cores (oversubscribed OpenMP
     # threads spin: validation becomes many times slower on a busy 2-core machine)
     threads = torch.get_num_threads()

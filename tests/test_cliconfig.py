@@ -18,9 +18,11 @@ STAGES = {"pretrain": PretrainConfig, "finetune": FinetuneConfig}
 # fields set, bools both ways, choices, a string with characters TOML must escape
 FLAGS = {
     "pretrain": ["--dataset", 'd "x"\\y.h5', "--lr", "1.2345678901234567e-05", "--no-crg", "--dagger", "0",
-                 "--loss", "expert", "--goal-weight", "0.3", "--seq-len", "3", "--force"],
+                 "--loss", "expert", "--goal-weight", "0.3", "--seq-len", "3", "--force",
+                 "--model", "we", "--model-option", "channels=8"],
     "finetune": ["--dataset", "smoke.h5", "--init", "runs/p/best.pt", "--seq-len", "2", "--no-spatial",
-                 "--lr", "3e-05", "--gamma", "0.95", "--workers", "3", "--acting", "greedy", "--freeze-extractor"],
+                 "--lr", "3e-05", "--gamma", "0.95", "--workers", "3", "--acting", "greedy", "--freeze-extractor",
+                 "--model", "my_models.nav:Net", "--model-option", "width=8", "--model-option", 'name=a "b"'],
 }
 
 

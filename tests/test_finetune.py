@@ -52,8 +52,10 @@ def test_model_flags_are_the_model_configs_fields():
     assert cfg.model_overrides() == {"crg": False, "region": False, "goal_head": True, "gcn_order": 2,
                                      "variant": "baseline"}
     assert FinetuneConfig(dataset="x").model_overrides() == {}
-    model_fields = {f.name for f in dataclasses.fields(ModelConfig) if f.metadata.get("cli", True)}
-    model_fields = (model_fields - {"variant"}) | {"model"}
+    # a field with a flag name of its own is copied under it: variant -> model, options -> model_option
+    model_fields = {f.metadata.get("flag", f.name).replace("-", "_") for f in dataclasses.fields(ModelConfig)
+                    if f.metadata.get("cli", True)}
+    assert {"model", "model_option"} <= model_fields
     assert model_fields <= {f.name for f in dataclasses.fields(PretrainConfig)}
     assert model_fields - {"precision"} <= {f.name for f in dataclasses.fields(FinetuneConfig)}
 

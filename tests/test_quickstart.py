@@ -15,7 +15,7 @@ def test_quickstart_runs_every_stage_and_writes_the_table(smoke_dataset, tmp_pat
             "--runs", "1", "--no-figures"]
     assert main(argv) == 0
     results = json.loads((out / "results.json").read_text())
-    assert set(results["agents"]) == {"Random", "Pretrained (behaviour cloning + DAgger)", "CRG-TSR (pretrained + A3C)"}
+    assert set(results["agents"]) == {"Random", "Pretrained (behaviour cloning + DAgger)", "crg-tsr (pretrained + A3C)"}
     for agg in results["agents"].values():
         assert 0.0 <= agg["overall"]["sr"] <= 1.0 and agg["overall"]["episodes"] > 0
     table = (out / "results.md").read_text()

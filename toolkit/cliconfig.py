@@ -110,7 +110,7 @@ def options_of(source: type, *, exclude: tuple[str, ...] = (), overrides: bool =
         for f in dataclasses.fields(source):
             if f.name in exclude or not f.metadata.get("cli", True):
                 continue
-            name = rename.get(f.name, f.name)
+            name = rename.get(f.name, f.name).replace("-", "_")  # a flag name (model-option) as a field name
             if name in annotations:
                 raise TypeError(f"{cls.__name__}.{name} is also a field of {source.__name__}")
             metadata = {**f.metadata, "help": first_sentence(docs.get(f.name, ""))}
@@ -209,6 +209,35 @@ def check_value(f: dataclasses.Field, value: Any, name: str | None = None) -> An
     if meta.get("above") is not None and not value > meta["above"]:
         raise CrgnavError(f"{name} must be greater than {meta['above']}, got {value!r}")
     return value
+
+
+def value_from_text(f: dataclasses.Field, text: str, name: str | None = None) -> Any:
+    """The value of field ``f`` written as text (a flag's argument, a ``NAME=VALUE`` option):
+    ``bool`` from true/false, yes/no, on/off, 1/0; ``int``, ``float``, ``str``; then checked
+    by :func:`check_value`. Bad text is a one-line ``CrgnavError`` calling the field ``name``."""
+    name = display_name(f) if name is None else name
+    base = _base(_type_name(f))
+    text = text.strip()
+    if base == "bool":
+        truth = {"true": True, "yes": True, "on": True, "1": True, "false": False, "no": False, "off": False, "0": False}
+        if text.lower() not in truth:
+            raise CrgnavError(f"{name} must be true or false, got {text!r}")
+        return check_value(f, truth[text.lower()], name)
+    kind = {"int": int, "float": float, "str": str}.get(base)
+    if kind is None:
+        raise CrgnavError(f"{name} cannot be given as text (a {base} field)")
+    try:
+        value = kind(text)
+    except ValueError:
+        raise CrgnavError(f"{name} must be {base}, got {text!r}") from None
+    return check_value(f, value, name)
+
+
+def text_of_value(value: Any) -> str:
+    """The text :func:`value_from_text` reads back as ``value`` (floats by ``repr``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value) if isinstance(value, float) else str(value)
 
 
 def check_fields(cfg: Any) -> Any:

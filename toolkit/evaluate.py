@@ -290,6 +290,9 @@ class EvaluateConfig:
     """dataset file (HDF5)"""
     agent: str = option("", metavar="AGENT")
     """'random', 'expert' or a checkpoint file"""
+    model: tuple[str, ...] = option((), repeat=True, metavar="MODULE:CLASS")
+    """the model kind of your own that the checkpoint records (MODULE:CLASS, as given to
+    pretrain --model), imported to load it: loading a checkpoint imports no code by itself"""
     split: str = "val"
     """the split whose fixed episodes are played: val or test (train has none)"""
     runs: int = option(1, min=1, max=1000)
@@ -333,6 +336,10 @@ def run(args: argparse.Namespace) -> int:
     dataset = _dataset(cfg.dataset, cfg.split, cfg.features)
     split_episodes(dataset, cfg.split, cfg.episodes_limit)
     from toolkit.agents import load_agent
+    from toolkit.models.registry import import_model_kind
+
+    for name in cfg.model:
+        import_model_kind(name)
 
     agent = load_agent(cfg.agent, dataset, cfg.seed, device)
     result = evaluate_agent(dataset, cfg.split, agent, runs=cfg.runs, seed=cfg.seed,

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args, option
 from toolkit.errors import CrgnavError
+from toolkit.models.registry import MODEL_NAMES
 
 # Budgets per preset (docs/design.md, "The recipe", has the measurements behind them).
 # Pretraining is behaviour cloning on expert trajectories followed by DAgger rounds; A3C then
@@ -55,6 +56,9 @@ class QuickstartConfig:
     """run folder (default runs/quickstart-PRESET); its config.toml records these options"""
     dataset: str | None = None
     """dataset file (default datasets/build/PRESET.h5)"""
+    model: str = option("crg-tsr", choices=MODEL_NAMES)
+    """the model kind trained (toolkit pretrain --model): a built-in kind, an entry point or
+    MODULE:CLASS of your own (docs/models.md)"""
     workers: int = option(default_factory=lambda: os.cpu_count() or 1, min=1)
     """processes for the build and A3C"""
     seed: int = option(0, min=0)
@@ -106,9 +110,11 @@ def run(args: argparse.Namespace) -> int:
     from rl import train as rl_train
     from toolkit import visualize
     from toolkit.cliconfig import save_run_config
+    from toolkit.models.registry import import_model_kind
     from toolkit.offline import build
 
     args = dataclass_from_args(QuickstartConfig, args)
+    import_model_kind(args.model)  # every stage runs in this process: once named, every stage has it
     budget = dict(BUDGETS[args.preset])
     for key in budget:
         if getattr(args, key, None) is not None:
@@ -124,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
                      "--workers", str(args.workers)])  # the longest stage: its progress bar shows
     if not (pre / "results.json").exists():
         _stage(pretrain_train, ["pretrain", "--dataset", str(dataset), "--out", str(pre), "--seed", seed,
+                            "--model", args.model,
                             "--episodes", str(budget["pretrain_episodes"]),
                             "--epochs", str(budget["pretrain_epochs"]), "--dagger", str(budget["dagger"]),
                             "--dagger-episodes", str(budget["dagger_episodes"]),
@@ -138,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
                             "--eval-every", str(budget["eval_every"]),
                             *(["--resume"] if (fine / "last.pt").exists() else [])])
     table = evaluate_all(dataset, out, {"Random": "random", "Pretrained (behaviour cloning + DAgger)": str(pre / "best.pt"),
-                                        "CRG-TSR (pretrained + A3C)": str(fine / "best.pt")},
+                                        f"{args.model} (pretrained + A3C)": str(fine / "best.pt")},
                          runs=budget["runs"], seed=args.seed)
     if args.figures:
         _stage(visualize, ["visualize", "--dataset", str(dataset), "--checkpoint", str(fine / "best.pt"),

@@ -1,4 +1,5 @@
-"""CRG-TSR, its ablations and the Baseline: one ``ModelConfig``, one ``NavModel``."""
+"""The navigation models: the kinds (``registry``: CRG-TSR and its ablations, the references,
+WE, your own: docs/models.md), one ``ModelConfig``, one ``NavModel``."""
 
 from toolkit.models.config import ModelConfig
 from toolkit.models.inputs import Observations

@@ -4,9 +4,14 @@ A checkpoint is a plain dict of tensors, numbers, strings and dicts (so that
 ``torch.load(weights_only=True)`` reads it)::
 
     {"kind": "pretrain" | "finetune", "model_config": ModelConfig.to_dict(),
+     "model_class": "module:Class" of the extractor (for error messages; never imported),
      "model_state": state_dict, "observation_contract": observation_contract(dataset),
      "dataset_fingerprint": str, "dataset": path, "crgnav_version": str,
      ...stage-specific keys (epoch, metrics, optimizer, rng...)}
+
+The model kind is ``model_config["variant"]`` (its options ``model_config["options"]``):
+loading a checkpoint imports no code (:func:`checkpoint_config`; a kind of the user's own
+needs the command's ``--model``, docs/models.md).
 
 Two checks use what a checkpoint records about its dataset:
 
@@ -132,6 +137,7 @@ def save_checkpoint(path: str | Path, kind: str, model: NavModel, dataset, **ext
     save_torch(path, {
         "kind": kind,
         "model_config": model.config.to_dict(),
+        "model_class": f"{type(model.extractor).__module__}:{type(model.extractor).__qualname__}",
         "model_state": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "observation_contract": observation_contract(dataset),
         "dataset_fingerprint": dataset.fingerprint,
@@ -168,11 +174,27 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> dict:
     return ckpt
 
 
+def checkpoint_config(ckpt: dict, source: str | Path | None = None) -> ModelConfig:
+    """The model config of a checkpoint, its kind known to this process (built in,
+    registered, an entry point, or named by this command's ``--model``); else one
+    ``CrgnavError`` naming the checkpoint and what to pass. Imports no code of its own."""
+    from toolkit.models.registry import extractor_class
+
+    cfg = ModelConfig.from_dict(ckpt["model_config"])
+    try:
+        extractor_class(cfg.variant)
+    except CrgnavError as exc:
+        recorded = ckpt.get("model_class")
+        hint = f" (its class: {recorded[:200]})" if isinstance(recorded, str) and recorded != cfg.variant else ""
+        raise CrgnavError(f"{source or 'the checkpoint'}: {exc}{hint}") from None
+    return cfg
+
+
 def model_from_checkpoint(ckpt: dict, dataset=None, source: str | Path | None = None) -> NavModel:
     """Rebuild the model of a checkpoint; check it fits ``dataset``'s observations
     (:func:`check_compatible`)."""
     check_model_checkpoint(ckpt, source)
-    cfg = ModelConfig.from_dict(ckpt["model_config"])
+    cfg = checkpoint_config(ckpt, source)
     if dataset is not None:
         check_compatible(ckpt, dataset, source)
     model = build_model(cfg)

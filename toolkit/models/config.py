@@ -1,4 +1,6 @@
-"""One frozen dataclass for every model the paper compares: CRG-TSR, its ablations, the Baseline.
+"""One frozen dataclass for every model kind: the fields they share (data dimensions, the
+policy, the heads, precision), CRG-TSR's and its ablations', the references' widths, and
+``options``, a kind's own hyperparameters (its ``Options`` dataclass, docs/models.md).
 
 Checkpoints store ``config.to_dict()`` and rebuild with ``ModelConfig.from_dict``; the data
 dimensions (feature map, appearance width) come from the dataset via
@@ -31,11 +33,18 @@ class ModelConfig:
     """Architecture of a navigation model (the defaults are the paper's CRG-TSR)."""
 
     variant: str = option("crg-tsr", flag="model")
-    """The model kind (``toolkit.models.registry``): "crg-tsr"; "baseline", the paper's vanilla Baseline (detection node features and the
-    globally pooled backbone map, concatenated, one linear + ReLU, straight into the LSTM);
-    "detection": a reference that is not in the paper, a 2-layer MLP on the current frame's
-    raw detection rows (box, confidence, label, depth, target indicator; no appearance, no
-    backbone map), the floor CRG-TSR has to beat."""
+    """The model kind (``toolkit.models.registry``, docs/models.md): "crg-tsr"; "baseline", the
+    paper's vanilla Baseline (detection node features and the globally pooled backbone map,
+    concatenated, one linear + ReLU, straight into the LSTM); "detection": a reference that is
+    not in the paper, a 2-layer MLP on the current frame's raw detection rows (box, confidence,
+    label, depth, target indicator; no appearance, no backbone map), the floor CRG-TSR has to
+    beat; "we": WE of Wortsman et al. 2019, the backbone map fused with a target embedding
+    (A3C only: docs/models.md has its command line); MODULE:CLASS, a model of your own
+    (imported because you named it); or the name of an installed crgnav.models entry point."""
+    options: tuple[str, ...] = option((), repeat=True, flag="model-option", metavar="NAME=VALUE")
+    """The kind's own hyperparameters, one NAME=VALUE per flag (--model-option channels=32 for
+    "we"): the fields of its extractor's ``Options`` dataclass (docs/models.md); checkpoints
+    record every one of them."""
     crg: bool = True
     """Learned category relation graph. Off: identity adjacency (no mixing between category
     nodes anywhere: GCN, ReLU(A F_a) and the SDGCN layers become per-node)."""
@@ -141,6 +150,8 @@ class ModelConfig:
         d = dict(d)
         if "feature_hw" in d:
             d["feature_hw"] = tuple(int(v) for v in d["feature_hw"])
+        if isinstance(d.get("options"), list):  # a JSON copy (results.json)
+            d["options"] = tuple(d["options"])
         return cls(**d).validate()
 
     @classmethod

@@ -1,19 +1,25 @@
 """The extractor interface: what every model kind receives and returns, and the helpers
-they share.
+they share (docs/models.md is the guide, with a runnable example in ``examples/``).
 
 A model kind is an ``nn.Module`` class registered in :mod:`toolkit.models.registry`; the
 :class:`~toolkit.models.nav.NavModel` around it adds what every kind shares (the pretraining
 action head, the goal head, the A3C policy), so a new kind is one module of this shape::
 
     class MyExtractor(nn.Module):
+        @dataclass(frozen=True)
+        class Options:                      # optional: the kind's own hyperparameters,
+            width: int = option(64, min=1)  # --model-option width=32 (cliconfig.option checks)
+
         def __init__(self, cfg: ModelConfig) -> None:
             super().__init__()
+            self.cfg = cfg
+            opts = kind_options(self, cfg)  # an Options, from cfg.options
             self.rep_dim = ...              # width of F, what the heads and the policy read
         def forward(self, obs: Observations, return_maps: bool = False):
             t = check_observations(obs, self.cfg)   # T = T' - L + 1 output steps
             ...
-            return rep, maps                # rep (B, T, rep_dim); maps: {name: tensor} for
-                                            # the figures (empty unless return_maps)
+            return rep, maps                # rep (B, T, rep_dim); maps: {name: tensor},
+                                            # empty unless return_maps
 
 ``obs`` (:class:`~toolkit.models.inputs.Observations`) holds windows of T' = T + L - 1
 frames (L = ``cfg.seq_len``); output step t reads frames t .. t + L - 1, the last one being
@@ -21,19 +27,72 @@ the current frame. ``obs.target`` (B,) is the target category; :func:`node_featu
 the per-category node rows X with the target indicator. An extractor that reads only the
 current frame takes ``[:, cfg.seq_len - 1:]``. It runs under the precision context of the
 call (``NavModel._precision``); ``rep`` may be bf16, NavModel casts it to fp32.
+
+``maps`` (with ``return_maps``): the names in :data:`FIGURE_MAPS`, at those shapes, are drawn
+by ``toolkit visualize`` (a kind returns the ones it has; a missing one is a figure skipped
+with its reason); any other name is an auxiliary output, handed back by
+``NavModel.represent(obs, return_maps=True)`` and ignored by the figures.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import torch
 from torch import Tensor
 
+from toolkit.cliconfig import text_of_value, value_from_text
 from toolkit.constants import NUM_CATEGORIES
 from toolkit.errors import CrgnavError
 from toolkit.models.config import ModelConfig
 from toolkit.models.inputs import Observations
 
 N = NUM_CATEGORIES
+
+# The maps toolkit visualize draws: name -> shape (B batch, T steps, N = 22 categories,
+# L = seq_len, HW = image tokens in raster order, heads of the module).
+FIGURE_MAPS: dict[str, str] = {
+    "adjacency": "(N, N), one matrix for every frame; or (B, T, N, N), the current frame's (adjacency.png)",
+    "temporal": "(B, T, N, heads, L, L): each node's attention over the window (temporal_attention.png)",
+    "spatial": "(B, T, N, heads, L): each node's current-frame query over the window (spatial_attention.png)",
+    "region": "(B, T, heads, HW, N): image tokens over the category tokens (region_attention.png)",
+}
+
+
+def kind_options(kind: Any, cfg: ModelConfig) -> Any:
+    """The ``Options`` dataclass of a kind (its class or an instance), filled from
+    ``cfg.options`` ("NAME=VALUE" strings; the fields not named keep their defaults and their
+    ``option()`` checks apply); None for a kind without ``Options``. Bad input is one
+    ``CrgnavError``."""
+    kind = kind if isinstance(kind, type) else type(kind)
+    spec = getattr(kind, "Options", None)
+    if spec is None:
+        if cfg.options:
+            raise CrgnavError(f"model kind {cfg.variant!r} takes no --model-option (got {cfg.options[0]!r})")
+        return None
+    fields = {f.name: f for f in dataclasses.fields(spec)}
+    values: dict[str, Any] = {}
+    for item in cfg.options:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise CrgnavError(f"--model-option {item!r} must be NAME=VALUE")
+        if name not in fields:
+            raise CrgnavError(f"--model-option {name}: model kind {cfg.variant!r} has no such option "
+                              f"(its options: {', '.join(fields)})")
+        if name in values:
+            raise CrgnavError(f"--model-option {name} is given twice")
+        values[name] = value_from_text(fields[name], text, f"--model-option {name}")
+    return spec(**values)
+
+
+def options_text(options: Any) -> tuple[str, ...]:
+    """Every field of an ``Options`` instance as "NAME=VALUE" (what checkpoints record, so a
+    later change of a default does not change what a checkpoint means); () for None."""
+    if options is None:
+        return ()
+    return tuple(f"{f.name}={text_of_value(getattr(options, f.name))}" for f in dataclasses.fields(options))
 
 
 def node_features(obs: Observations) -> Tensor:

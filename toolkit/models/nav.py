@@ -15,15 +15,16 @@ from toolkit.models.config import ModelConfig
 from toolkit.models.heads import BCHead, GoalHead, PolicyNet
 from toolkit.models.inputs import Observations
 from toolkit.models.layers import in_reference_numerics, reference_numerics
-from toolkit.models.registry import extractor_class
+from toolkit.models.registry import extractor_class, with_all_options
 
 
 class NavModel(nn.Module):
-    """extractor (-> F) + bc_head (pretraining) + goal_head (auxiliary) + policy_net (A3C)."""
+    """extractor (-> F) + bc_head (pretraining) + goal_head (auxiliary) + policy_net (A3C).
+    ``config`` is the one given with its kind's options in full (``with_all_options``)."""
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        config.validate()
+        config = with_all_options(config.validate())
         self.config = config
         self.extractor = extractor_class(config.variant)(config)
         self.rep_dim: int = self.extractor.rep_dim

@@ -28,8 +28,8 @@ Writes into ``--out`` (every file atomically, so a reader never sees half a PNG)
 - ``curves.png`` (Figure 7, only with ``--curves``): success rate and episode length against
   training episodes for each ``[LABEL=]DIR`` (``DIR/log.jsonl`` of ``toolkit finetune``; a
   ``toolkit pretrain`` log gives accuracy and loss against epochs).
-- ``index.json``: the figures written, the ones skipped and why (a disabled module, the
-  Baseline), the episodes shown and every agent's actions, success and length on them.
+- ``index.json``: the figures written, the ones skipped and why (a disabled module, a
+  model kind without that map: ``toolkit.models.extractor.FIGURE_MAPS``), the episodes shown and every agent's actions, success and length on them.
 
 The "attention episode" is the shown episode in which the checkpoint agent saw the most
 different states (among its successes, if any); all model figures come from one forward pass

@@ -12,21 +12,21 @@ from toolkit.visualize.common import annotate, frame_labels, node_mean, save_fig
 
 
 # ---------------------------------------------------------------------- Figure 8a
-def fig_adjacency(model, maps, obs_present: np.ndarray, path: Path, dpi: int) -> tuple[str | None, dict]:
-    """Returns (skip reason or None, extra index info)."""
+def fig_adjacency(maps, obs_present: np.ndarray, path: Path, dpi: int) -> tuple[str | None, dict]:
+    """The model's "adjacency" map (:data:`toolkit.models.extractor.FIGURE_MAPS`): one learned
+    (N, N) matrix, or the current frame's (T, N, N) averaged over the steps where each
+    category is detected. Returns (skip reason or None, extra index info)."""
     import matplotlib.pyplot as plt
-    import torch
     from matplotlib.patches import Rectangle
 
-    cfg = model.config
-    if cfg.variant == "baseline":
-        return "the Baseline has no category relation graph", {}
-    if not cfg.crg:
-        return "crg=False: the model uses the identity adjacency (no relations learned)", {}
-    if cfg.graph == "crg":
-        with torch.no_grad():
-            a = model.extractor.graph.learned_adjacency().float().cpu().numpy()
-        title = "Learned category adjacency  A = softmax(ReLU(E$_1$E$_2^T$))"
+    if "adjacency" not in maps:
+        return "the model returns no adjacency map (a kind without a category graph)", {}
+    learned = maps["adjacency"].dim() == 2
+    if learned:
+        a = maps["adjacency"].numpy()
+        if np.allclose(a, np.eye(len(a))):
+            return "the adjacency is the identity: no relations between categories (e.g. crg=False)", {}
+        title = "Learned category adjacency  A (e.g. CRG-TSR's softmax(ReLU(E$_1$E$_2^T$)))"
         note = "each row sums to 1; the box marks the row's strongest relation"
     else:
         per = maps["adjacency"][0].numpy()  # (T, N, N), the current frame's
@@ -35,7 +35,7 @@ def fig_adjacency(model, maps, obs_present: np.ndarray, path: Path, dpi: int) ->
             rows = obs_present[:, i]
             if rows.any():
                 a[i] = per[rows, i].mean(0)
-        title = f"Per-frame adjacency ({cfg.graph} graph), mean over one episode"
+        title = "Per-frame adjacency, mean over one episode"
         note = "row i: mean over the steps where category i is detected; blank: never detected"
     fig, ax = plt.subplots(figsize=(10.5, 9.2))
     cmap = plt.get_cmap("viridis").with_extremes(bad="#e8e8e8")
@@ -57,7 +57,7 @@ def fig_adjacency(model, maps, obs_present: np.ndarray, path: Path, dpi: int) ->
             ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="#ff3030", linewidth=1.6))
     ax.set_title(f"{title}\n{note}", fontsize=11)
     cbar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="$A_{ij}$")
-    if cfg.graph == "crg":
+    if learned:
         cbar.ax.axhline(1 / n, color="white", linewidth=2)
         cbar.ax.text(1.1, 1 / n, " uniform\n 1/22", transform=cbar.ax.get_yaxis_transform(),
                      va="center", fontsize=7)

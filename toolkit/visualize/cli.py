@@ -46,6 +46,9 @@ class VisualizeConfig:
     """model checkpoint (toolkit pretrain / finetune): attention figures, first agent"""
     out: str = ""
     """output folder"""
+    model: tuple[str, ...] = option((), repeat=True, metavar="MODULE:CLASS")
+    """model kinds of your own that the checkpoints record (MODULE:CLASS, as given to pretrain
+    --model), imported to load them: loading a checkpoint imports no code by itself"""
     agents: str = "random,expert"
     """more agents for trajectories.png, comma-separated: 'random', 'expert' or checkpoint
     files ('' for none)"""
@@ -161,8 +164,11 @@ def run(args: argparse.Namespace) -> int:
         raise CrgnavError(f"--out {out} exists and is not a folder")
     curves = parse_curves(list(args.curves) or None)
     from toolkit.device import resolve_device
+    from toolkit.models.registry import import_model_kind
 
     device = resolve_device(args.device)
+    for name in args.model:
+        import_model_kind(name)
     ds, episodes = _open(args)
     ckpt, model = load_model(args.checkpoint, ds, device)
     cfg = model.config
@@ -222,8 +228,7 @@ def run(args: argparse.Namespace) -> int:
         skipped.append({"name": name, "reason": reason})
         print(f"skipped {name}.png: {reason}")
 
-    baseline = cfg.variant == "baseline"
-    reason, info = fig_adjacency(model, maps, present_now, out / "adjacency.png", args.dpi)
+    reason, info = fig_adjacency(maps, present_now, out / "adjacency.png", args.dpi)
     if reason:
         skip("adjacency", reason)
     else:
@@ -231,10 +236,9 @@ def run(args: argparse.Namespace) -> int:
 
     def unavailable(module: str) -> str | None:
         """Why a module's attention figure cannot be drawn, or None."""
-        if baseline:
-            return "the Baseline has no attention modules"
         if module not in maps:
-            return f"{module} attention is disabled in this checkpoint ({module}=False)"
+            return (f"the model returns no {module!r} map ({module} attention disabled, or a kind "
+                    "without it)")
         return None
 
     for module, draw in (("temporal", fig_temporal), ("spatial", fig_spatial)):
@@ -270,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
     extra.update({
         "dataset": str(args.dataset), "checkpoint": str(args.checkpoint), "checkpoint_kind": ckpt.get("kind"),
         "model": {k: v for k, v in cfg.to_dict().items()
-                  if k in ("variant", "graph", "crg", "temporal", "spatial", "region", "seq_len", "heads")},
+                  if k in ("variant", "options", "graph", "crg", "temporal", "spatial", "region", "seq_len", "heads")},
         "split": args.split, "seed": args.seed, "agents": names, "attention_episode": att_i,
         "figures": figures, "skipped": skipped, "episodes": shown,
     })
