@@ -63,6 +63,15 @@ def test_gradients_reach_every_extractor_parameter():
     assert not dead, dead
 
 
+def test_the_docs_give_the_recipe_the_campaign_runs():
+    from paper_tables import WE_RECIPE
+
+    recipe = " ".join(WE_RECIPE)
+    root = Path(__file__).resolve().parents[1]
+    for doc in ("docs/models.md", "README.md"):
+        assert recipe in (root / doc).read_text(), doc
+
+
 @pytest.mark.slow  # A3C in a worker process, twice an evaluation
 def test_we_recipe_finetunes_from_scratch_and_pretrains(synthetic_dataset, synthetic, tmp_path):
     from paper_tables import WE_RECIPE
