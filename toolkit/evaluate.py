@@ -303,6 +303,9 @@ class EvaluateConfig:
     agent: str = option("", metavar="AGENT")
     """'random', 'expert', a checkpoint file, or a folder of checkpoints: every *.pt in it
     (e.g. a run folder), one JSON each and a summary table in --out"""
+    model: tuple[str, ...] = option((), repeat=True, metavar="MODULE:CLASS")
+    """the model kind of your own that the checkpoint records (MODULE:CLASS, as given to
+    pretrain --model), imported to load it: loading a checkpoint imports no code by itself"""
     split: str = option("val", choices=EVAL_SPLITS)
     """the split whose fixed episodes are played (train has none)"""
     runs: int = option(1, min=1, max=1000)
@@ -364,6 +367,10 @@ def run(args: argparse.Namespace) -> int:
         check_output_file(cfg.json, "--json")  # fail before the evaluation, not after
     dataset = _dataset(cfg.dataset, cfg.split, cfg.features)
     split_episodes(dataset, cfg.split, cfg.episodes_limit)
+    from toolkit.models.registry import import_model_kind
+
+    for name in cfg.model:
+        import_model_kind(name)
     if folder is not None:
         return evaluate_folder(cfg, folder, dataset, device)
     from toolkit.agents import load_agent
