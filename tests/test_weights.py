@@ -36,11 +36,12 @@ def exported(synthetic, tmp_path):
 
 def test_the_exported_weights_load_back_identical(exported, synthetic, monkeypatch):
     from toolkit.models.checkpoint import load_checkpoint, model_from_checkpoint
+    from toolkit.models.config import ModelConfig
 
     ckpt, out = exported
     info = json.loads(out.with_suffix(".json").read_text())
     original = model_from_checkpoint(load_checkpoint(ckpt), synthetic)
-    assert info["kind"] == "pretrain" and info["model_config"] == original.config.to_dict()
+    assert info["kind"] == "pretrain" and ModelConfig.from_dict(info["model_config"]) == original.config
     assert info["data_dims"]["feature_shape"] == list(synthetic.feature_shape)
     assert info["data_dims"]["appearance_dim"] == synthetic.appearance_dim
     assert info["parameters"] == sum(p.numel() for p in original.state_dict().values())
