@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -139,7 +139,8 @@ def test_run_writes_log_checkpoints_and_results(run_dir):
     assert {"Success rate", "Pretraining accuracy", "Loss"} <= set(curve_series(log))
     assert {"train/loss", "val/sr", "val/spl", "val/accuracy"} <= set(scalar_tags(log[-1]))
     # the resolved config beside the outputs, as --config reads it back
-    assert PretrainConfig(**read_config(out / "config.toml", PretrainConfig)) == PretrainConfig(**saved["pretrain_config"])
+    from_toml = PretrainConfig(**read_config(out / "config.toml", PretrainConfig))
+    assert json.loads(json.dumps(asdict(from_toml))) == saved["pretrain_config"]  # JSON has lists for tuples
 
 
 def test_checkpoint_round_trip(run_dir, synthetic, tmp_path):
