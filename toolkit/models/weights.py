@@ -23,7 +23,6 @@ Needs the ``safetensors`` package (``pip install "crgnav[safetensors]"``).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 
 from toolkit.cliconfig import add_dataclass_arguments, dataclass_from_args, option
 from toolkit.errors import CrgnavError
+from toolkit.io import sha256_file
 
 FORMAT = "crgnav-weights"
 FORMAT_VERSION = 1
@@ -51,14 +51,6 @@ def weights_paths(out: str | Path) -> tuple[Path, Path]:
     if out.suffix in (SUFFIX, ".json"):
         out = out.with_suffix("")
     return out.with_name(out.name + SUFFIX), out.with_name(out.name + ".json")
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def export_weights(checkpoint: str | Path, out: str | Path) -> tuple[Path, Path]:
@@ -92,7 +84,7 @@ def export_weights(checkpoint: str | Path, out: str | Path) -> tuple[Path, Path]
         "source": str(checkpoint),
         "tensors": len(state),
         "parameters": int(sum(v.numel() for v in state.values())),
-        "sha256": _sha256(tensors_path),
+        "sha256": sha256_file(tensors_path),
     })
     return tensors_path, config_path
 
@@ -116,7 +108,7 @@ def load_weights(path: str | Path) -> dict[str, Any]:
     if info.get("format_version") != FORMAT_VERSION:
         raise CrgnavError(f"{config_path} has format version {info.get('format_version')!r}; this crgnav "
                           f"reads version {FORMAT_VERSION}")
-    if info.get("sha256") != _sha256(tensors_path):
+    if info.get("sha256") != sha256_file(tensors_path):
         raise CrgnavError(f"{tensors_path} does not match the sha256 that {config_path.name} records "
                           "(a damaged copy, or weights exported apart from this config)")
     st = _safetensors()
