@@ -857,20 +857,25 @@ def test_evaluate_runs_on_an_import_with_a_checkpoint_of_the_same_contract(synth
     assert err.count("\n") == 1 and "does not fit the observations" in err
 
 
-def test_round_trip_smoke_and_evaluate(smoke_dataset, tmp_path, capsys):
+@pytest.mark.slow  # builds two PyBullet rooms
+def test_round_trip_of_an_oracle_build_and_evaluate(tmp_path, capsys):
     from toolkit.models import ModelConfig, build_model
     from toolkit.models.checkpoint import save_checkpoint
+    from toolkit.offline.build import build_dataset
+    from toolkit.testing import tiny_recipe
 
-    thor, back = tmp_path / "thor", tmp_path / "back.h5"
-    assert main(["export-ai2thor", str(smoke_dataset), "--out", str(thor), "--no-progress"]) == 0
+    built, thor, back = tmp_path / "built.h5", tmp_path / "thor", tmp_path / "back.h5"
+    build_dataset(tiny_recipe(val_scenes=0, test_scenes=1, room_types=("bathroom",), image_size=32), built,
+                  workers=1, progress=False)
+    assert main(["export-ai2thor", str(built), "--out", str(thor), "--no-progress"]) == 0
     assert main(["import-ai2thor", str(thor), "--out", str(back), "--episodes", str(thor / "test_val_split"),
                  "--no-progress"]) == 0
-    original = open_dataset(smoke_dataset)
+    original = open_dataset(built)
     assert_same_dataset(original, open_dataset(back))
     info = inspect_file(back)
     assert info["valid"], info["problems"]
     # objectIds come from the rooms' spec; every goal state is listed under an instance of its type
-    visible = json.loads((thor / "FloorPlan1" / "visible_object_map_1.5.json").read_text())
+    visible = json.loads((thor / "FloorPlan401" / "visible_object_map_1.5.json").read_text())
     assert visible and all(F.object_type(oid) in CATEGORY_INDEX for oid in visible)
     torch.set_num_threads(1)
     ckpt = tmp_path / "pre.pt"

@@ -88,14 +88,14 @@ def test_dial_scores_every_cell_once_and_draws_the_figure(dial, tmp_path, capsys
     assert "scored for another checkpoint" in capsys.readouterr().err
 
 
-@pytest.mark.slow  # builds two tiny PyBullet datasets
+@pytest.mark.slow  # builds two PyBullet datasets of two bathrooms
 def test_dial_on_tiny_builds_of_two_perceptions(tmp_path):
     from toolkit.offline.build import build_dataset
 
     paths = []
-    for name, cfg in (("oracle", tiny_recipe(val_scenes=0, test_scenes=1)),
-                      ("noisy", tiny_recipe(val_scenes=0, test_scenes=1, perception="noisy", miss_prob=0.3,
-                                            depth_noise=0.2))):
+    rooms = {"val_scenes": 0, "test_scenes": 1, "room_types": ("bathroom",), "image_size": 32}
+    for name, cfg in (("oracle", tiny_recipe(**rooms)),
+                      ("noisy", tiny_recipe(**rooms, perception="noisy", miss_prob=0.3, depth_noise=0.2))):
         paths.append(tmp_path / f"{name}.h5")
         build_dataset(cfg, paths[-1], workers=1, progress=False)
     points = perception_dial.load_points([str(p) for p in paths], "test")
