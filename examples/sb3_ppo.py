@@ -9,7 +9,9 @@
 3. the trained model as a policy on the env's observations (:class:`toolkit.external.SB3Policy`,
    what ``toolkit evaluate --agent OUT/ppo.zip --trust-pickle`` plays), on the ``--split`` fixed episodes
    (``--runs`` sampled runs): the same table and ``--json`` file as ``toolkit evaluate``
-   (``OUT/evaluate.json``), beside the SB3 model (``OUT/ppo.zip``).
+   (``OUT/evaluate.json``), beside the SB3 model (``OUT/ppo.zip``) and its training log
+   (``OUT/progress.csv``; without a logger of its own, SB3 would make an empty folder in the
+   system's temporary directory on every ``learn``).
 
 A few thousand steps is a smoke test of the plumbing, not a trained navigator: a memoryless
 MLP on pooled features is far from CRG-TSR (``toolkit quickstart`` trains that).
@@ -36,6 +38,7 @@ def main(argv: list[str] | None = None) -> dict:
     import gymnasium
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
 
     import toolkit.env  # noqa: F401  (registers crgnav/ObjectNav-v0)
     from toolkit.evaluate import evaluate_agent, json_payload
@@ -55,8 +58,9 @@ def main(argv: list[str] | None = None) -> dict:
     n_steps = max(16, min(256, args.steps // args.envs))
     model = PPO("MultiInputPolicy", envs, n_steps=n_steps, batch_size=min(64, n_steps * args.envs),
                 seed=args.seed, device="cpu", verbose=0)
-    model.learn(total_timesteps=args.steps)
     args.out.mkdir(parents=True, exist_ok=True)
+    model.set_logger(configure(str(args.out), ["csv"]))
+    model.learn(total_timesteps=args.steps)
     model.save(args.out / "ppo.zip")
 
     # EVALUATE: the split's fixed episodes, as toolkit evaluate plays them

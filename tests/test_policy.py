@@ -281,8 +281,9 @@ def test_done_mask_needs_a_policy_with_logits(synthetic, agent_module):
 
 
 @pytest.mark.slow  # trains a PPO model for a few steps (seconds)
-def test_sb3_zip_is_scored_by_toolkit_evaluate(synthetic_dataset, synthetic, tmp_path, capsys):
+def test_sb3_zip_is_scored_by_toolkit_evaluate(synthetic_dataset, synthetic, tmp_path, capsys, monkeypatch):
     pytest.importorskip("stable_baselines3")
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3"))  # SB3's default: a new folder in /tmp per learn
     import gymnasium
     from stable_baselines3 import PPO
 

@@ -72,4 +72,4 @@ def test_sb3_ppo_example_trains_and_scores(synthetic_dataset, tmp_path):
     assert saved["overall"] == json.loads(json.dumps(payload["overall"]))
     assert saved["runs"] == 2 and saved["split"] == "val"
     assert 0.0 <= saved["overall"]["sr"] <= 1.0 and saved["overall"]["spl"] <= saved["overall"]["sr"]
-    assert (tmp_path / "ppo.zip").is_file()
+    assert (tmp_path / "ppo.zip").is_file() and (tmp_path / "progress.csv").is_file()
