@@ -111,7 +111,8 @@ def test_torchrun_cli(synthetic_dataset, tmp_path):
            "--seq-len", "2", "--layers", "1", "--heads", "2", "--episodes", "8", "--val-episodes", "4",
            "--epochs", "1", "--dagger", "0", "--batch-size", "8", "--no-val-sr", "--device", "cpu",
            "--no-progress"]
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    # TMPDIR: torchrun leaves its torchelastic_* folder behind; in the test's folder, not /tmp
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "TMPDIR": str(tmp_path)}
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "[rank 0/2] epoch   1" in done.stdout

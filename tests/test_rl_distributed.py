@@ -70,7 +70,8 @@ def test_finetune_on_two_ranks_under_torchrun(synthetic_dataset, tmp_path):
            "--workers", "1", "--envs-per-worker", "2", "--episodes", "12", "--num-steps", "8",
            "--eval-every", "1000", "--eval-episodes", "4", "--log-every", "2", "--sync-every", "1",
            "--seq-len", "2", "--layers", "1", "--heads", "2"]
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    # TMPDIR: torchrun leaves its torchelastic_* folder behind; in the test's folder, not /tmp
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "TMPDIR": str(tmp_path)}
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
