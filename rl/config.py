@@ -79,8 +79,9 @@ class FinetuneConfig:
     value_coef: float = option(VALUE_COEF, min=0.0)
     """value loss weight"""
     freeze_extractor: bool = False
-    """train only the policy (LSTM, actor, critic): the extractor and the pretraining heads
-    keep their --init weights, and the update skips the extractor's backward"""
+    """train only the policy (LSTM, actor, critic; and a self-adapting kind's interaction
+    loss, which only A3C trains): the extractor and the pretraining heads keep their --init
+    weights, and the update skips the extractor's backward"""
     value_warmup: int = option(0, min=0)
     """each worker's first N updates train the critic alone (the policy loss is off), so the
     first policy gradients use a critic that has seen returns"""

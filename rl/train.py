@@ -40,7 +40,9 @@ to the bc_head's and the actor starts near zero, so step 0 plays the behaviour-c
 and A3C fine-tunes the head with the rest; with ``bc_prior=False`` (the paper's setting) the
 head gets no gradient and is carried along unchanged. ``--freeze-extractor`` (the recipe of
 docs/design.md) trains ``policy_net`` alone: the extractor and the pretrained heads keep their
-weights and the update skips the extractor backward. Without ``--init`` the whole model
+weights and the update skips the extractor backward (a self-adapting kind's interaction loss
+is the exception: only A3C's meta-objective trains it, so it keeps learning,
+:func:`toolkit.models.adaptation.meta_learned_parameters`). Without ``--init`` the whole model
 starts from scratch (the paper's "without pre-training" row).
 
 The folder's lifecycle is every training stage's (:class:`toolkit.runs.RunFolder`: one

@@ -50,6 +50,7 @@ from rl.rollout import NO_ACTION, Rollout, packed_memory, packed_windows, policy
 from rl.shared_adam import FlatParameters, SharedAdam
 from toolkit.device import to_device
 from toolkit.models import ModelConfig, NavModel, build_model
+from toolkit.models.adaptation import meta_learned_parameters
 from toolkit.models.inputs import gather
 
 
@@ -116,9 +117,10 @@ class LocalModels:
         self.flat = FlatParameters(self.train)
         self._host_grad = None if self.device.type == "cpu" else torch.empty(
             self.flat.data.numel(), pin_memory=torch.cuda.is_available())
-        if freeze:  # only policy_net learns; the others' gradient views stay zero
+        if freeze:  # only policy_net (and a meta-learned interaction loss) learns; the others' gradient views stay zero
+            meta = meta_learned_parameters(self.train)
             for name, p in self.train.named_parameters():
-                if not name.startswith("policy_net."):
+                if not name.startswith("policy_net.") and id(p) not in meta:
                     p.requires_grad_(False)
         self.train.policy_net.lstm.grad_in_place = fast  # into the flat gradient, no temporaries
         self.act = self.train

@@ -106,7 +106,10 @@ def test_the_interaction_loss_learns_from_the_meta_objective(second_order):
     assert model.extractor.image.weight.grad.abs().sum() > 0  # the shared weights' meta-gradient
 
 
-def test_a_meta_update_hands_over_the_gradient_of_every_part(synthetic):
+def meta_update(synthetic, freeze: bool = False):
+    """One A3C meta-update of a small SAVN (inner steps every step) on two 4-step episodes:
+    the local models, what the shared Adam was handed (the flat gradient), the stats, the
+    episodes and the per-step counter calls."""
     from rl.config import FinetuneConfig
     from rl.meta import MetaLearner
     from rl.update import LocalModels
@@ -121,19 +124,38 @@ def test_a_meta_update_hands_over_the_gradient_of_every_part(synthetic):
             self.grad = grad.clone()
 
     optimizer = Handoff()
-    local = LocalModels(cfg, "fp32", "fp32")
+    local = LocalModels(cfg, "fp32", "fp32", freeze=freeze)
     envs = [OfflineNavEnv(synthetic, "train", copy_observations=False, max_steps=4) for _ in range(2)]
     calls = []
     stats, episodes = MetaLearner(local, synthetic, envs, seed=0).update(
         optimizer, FinetuneConfig(dataset="x"), lambda e, s: calls.append((e, s)) or False)
+    return local, optimizer.grad, stats, episodes, calls
+
+
+def gradient_of(local, grad, p):
+    start = (p.data_ptr() - local.flat.data.data_ptr()) // p.element_size()
+    return grad[start : start + p.numel()]
+
+
+def test_a_meta_update_hands_over_the_gradient_of_every_part(synthetic):
+    local, grad, stats, episodes, calls = meta_update(synthetic)
     assert stats["rollouts"] == 2 == len(episodes) and stats["steps"] == sum(e["length"] for e in episodes)
     assert sum(s for _, s in calls) == stats["steps"] and sum(e for e, _ in calls) == 2
     # before every step but the first, twice at most: none after an episode's last step
     assert stats["inner_steps"] == sum(min(e["length"] - 1, 2) for e in episodes) > 0
     for name, p in local.train.named_parameters():  # the meta-gradient reaches them, the interaction loss included
         if name.startswith(("extractor.", "policy_net.lstm", "policy_net.actor")):
-            start = (p.data_ptr() - local.flat.data.data_ptr()) // p.element_size()
-            assert optimizer.grad[start : start + p.numel()].abs().sum() > 0, name
+            assert gradient_of(local, grad, p).abs().sum() > 0, name
+
+
+def test_a_frozen_extractor_keeps_the_interaction_loss_learning(synthetic):
+    """The recipe's A3C (--freeze-extractor) trains the policy and the interaction loss, which
+    nothing before A3C trains; every other extractor weight gets no meta-gradient."""
+    local, grad, *_ = meta_update(synthetic, freeze=True)
+    moved = {".".join(name.split(".")[:2]) for name, p in local.train.named_parameters()
+             if gradient_of(local, grad, p).abs().sum() > 0}
+    assert {"extractor.interaction_loss", "policy_net.lstm", "policy_net.actor"} <= moved
+    assert {m for m in moved if m.startswith("extractor.")} == {"extractor.interaction_loss"}
 
 
 # ---------------------------------------------------------------------- the policy (toolkit.policy)

@@ -40,6 +40,16 @@ def adaptation(model) -> Adaptation | None:
     return getattr(model.extractor, "adaptation", None)
 
 
+def meta_learned_parameters(model) -> set[int]:
+    """Ids of the parameters that only A3C's meta-objective trains: the interaction loss of a
+    kind that adapts (pretraining gives it no gradient), empty for every other kind. A3C with
+    ``--freeze-extractor`` keeps them learning beside the policy: frozen, the inner steps
+    would follow the gradient of a loss left at its initialization."""
+    if adaptation(model) is None:
+        return set()
+    return {id(p) for p in model.extractor.interaction_loss.parameters()}
+
+
 class EpisodeWeights:
     """One episode's fast weights, its LSTM state and the rows of its steps since the last
     inner step; acts one step at a time (batch 1) through ``torch.func.functional_call``, so
