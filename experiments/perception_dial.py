@@ -23,7 +23,8 @@ a rerun skips the cells that exist (after checking each was scored for the same 
 and dataset) and scores the rest. After every cell ``OUT/perception_dial.md`` (SR with its
 95 % interval and SPL per agent and dataset), ``OUT/perception_dial.json`` and
 ``OUT/perception_dial.png`` (SR against detector quality, one line per agent, at print
-size) are rewritten from the cells that exist.
+size) are rewritten from the cells that exist; the report also gives each agent's SR change
+against the first dataset, paired on the same episodes, with its interval and p-value.
 
 Detector quality is measured the same way for every perception, on the split's states: the
 node rows' recall (a category with a visible instance has a row) and precision (a row's
@@ -259,6 +260,42 @@ def collect(out: Path, points: list[Point], agents: list[Agent]) -> list[dict]:
     return rows
 
 
+def paired_changes(out: Path, points: list[Point], agents: list[Agent], rows: list[dict], resamples: int,
+                   seed: int) -> list[dict]:
+    """Each agent's SR on every dataset after the first minus its SR on the first, paired on
+    the same episodes (each episode's success averaged over the runs): the difference with its
+    95 % interval and p-value from :func:`toolkit.stats.paired_difference` (rooms, then
+    episodes). A matched agent's pair is its two checkpoints, each on its own dataset."""
+    from toolkit.compare import load_result
+    from toolkit.stats import paired_difference
+
+    if resamples <= 0:
+        return []
+    by = {(r["agent"], r["dataset_index"]): r for r in rows}
+    changes = []
+    for agent in agents:
+        first = by.get((agent.label, 0))
+        if first is None:
+            continue
+        a = load_result(out / first["json"])
+        where = {k: i for i, k in enumerate(a.keys)}
+        for i in range(1, len(points)):
+            r = by.get((agent.label, i))
+            if r is None:
+                continue
+            b = load_result(out / r["json"])
+            if sorted(b.keys) != sorted(a.keys):
+                raise CrgnavError(f"{out / r['json']} and {out / first['json']} score different episodes "
+                                  "(another --episodes-limit?): remove one and rerun")
+            order = np.array([where[k] for k in b.keys])
+            c = paired_difference(a.success.mean(0)[order], b.success.mean(0), b.rooms, resamples=resamples,
+                                  seed=seed)
+            changes.append({"agent": agent.label, "dataset": points[i].label, "dataset_index": i,
+                            "against": points[0].label, "sr_change": c.difference, "low": c.low, "high": c.high,
+                            "p_value": c.p_value})
+    return changes
+
+
 # ---------------------------------------------------------------------- the report
 def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
@@ -268,7 +305,8 @@ def quality_text(q: dict) -> str:
     return f"recall {_pct(q['recall'])} %, precision {_pct(q['precision'])} %"
 
 
-def write_report(out: Path, points: list[Point], agents: list[Agent], rows: list[dict], split: str) -> str:
+def write_report(out: Path, points: list[Point], agents: list[Agent], rows: list[dict], split: str,
+                 resamples: int = 0, seed: int = 0) -> str:
     by = {(r["agent"], r["dataset_index"]): r for r in rows}
     header = ["Agent", *(p.label for p in points)]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
@@ -289,6 +327,13 @@ def write_report(out: Path, points: list[Point], agents: list[Agent], rows: list
         "episodes), then SPL. Node rows: recall and precision against the categories with a visible instance, "
         f"over the {split} split's states. *: the agent scored on the perception it was trained on (the other "
         "cells: toolkit evaluate --perception-shift).\n")
+    changes = paired_changes(out, points, agents, rows, resamples, seed)
+    if changes:
+        text += (f"\n| Agent | Dataset | SR change against {points[0].label} [95% CI] | p |\n|---|---|---|---|\n"
+                 + "".join(f"| {c['agent']} | {c['dataset']} | {100 * c['sr_change']:+.1f} "
+                           f"[{100 * c['low']:+.1f}, {100 * c['high']:+.1f}] | {c['p_value']:.4f} |\n" for c in changes)
+                 + "\nPaired on the same episodes (each episode's success averaged over the runs; bootstrap over "
+                   "rooms, then episodes).\n")
     out.mkdir(parents=True, exist_ok=True)
     with atomic_path(out / "perception_dial.md") as tmp:
         tmp.write_text(text)
@@ -299,7 +344,7 @@ def write_report(out: Path, points: list[Point], agents: list[Agent], rows: list
         "agents": [{"label": a.label, "matched": a.matched,
                     "checkpoints": [str(a.checkpoints[i]) if i in a.checkpoints else None
                                     for i in range(len(points))]} for a in agents],
-        "cells": rows})
+        "cells": rows, "changes": changes})
     if rows:
         plot(points, agents, rows, out / "perception_dial.png", split)
     return text
@@ -374,8 +419,10 @@ def run(args: argparse.Namespace) -> int:
                 if checkpoint is None or finished(path, point, checkpoint) is not None:
                     continue
                 score(args, path, point, checkpoint)
-                write_report(args.out, points, agents, collect(args.out, points, agents), args.split)
-    print(write_report(args.out, points, agents, collect(args.out, points, agents), args.split))
+                write_report(args.out, points, agents, collect(args.out, points, agents), args.split,
+                             args.resamples, args.seed)
+    print(write_report(args.out, points, agents, collect(args.out, points, agents), args.split,
+                       args.resamples, args.seed))
     print(f"wrote {args.out / 'perception_dial.md'}, .json and .png")
     return 0
 

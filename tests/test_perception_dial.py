@@ -75,8 +75,16 @@ def test_dial_scores_every_cell_once_and_draws_the_figure(dial, tmp_path, capsys
     assert not own["differs"]  # the matched line's checkpoint was trained on this perception
     report = json.loads((out / "perception_dial.json").read_text())
     assert len(report["cells"]) == 4 and [d["label"] for d in report["datasets"]] == ["oracle", "noisy (miss 0.2)"]
+    # each line's change against the first dataset, paired on the episodes: the cells' SR difference
+    sr = {(c["agent"], c["dataset_index"]): c["sr"] for c in report["cells"]}
+    changes = {c["agent"]: c for c in report["changes"]}
+    assert set(changes) == {"CRG-TSR", "Each level"}
+    for agent, c in changes.items():
+        assert c["sr_change"] == pytest.approx(sr[agent, 1] - sr[agent, 0])
+        assert c["low"] <= c["sr_change"] <= c["high"] and 0 < c["p_value"] <= 1
     table = (out / "perception_dial.md").read_text()
     assert "| CRG-TSR |" in table and "| Each level |" in table and "node rows" in table
+    assert "SR change against oracle" in table
     assert (out / "perception_dial.png").stat().st_size > 0
     stamp = {p: p.stat().st_mtime_ns for p in (out / "cells").rglob("*.json")}
     capsys.readouterr()
