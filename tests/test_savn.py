@@ -108,7 +108,7 @@ def test_the_interaction_loss_learns_from_the_meta_objective(second_order):
 
 def meta_update(synthetic, freeze: bool = False):
     """One A3C meta-update of a small SAVN (inner steps every step) on two 4-step episodes:
-    the local models, what the shared Adam was handed (the flat gradient), the stats, the
+    the local models, what the shared Adam is handed (the flat gradient), the stats, the
     episodes and the per-step counter calls."""
     from rl.config import FinetuneConfig
     from rl.meta import MetaLearner
