@@ -45,6 +45,14 @@ class _Trace:
         return a
 
 
+def played_alike(ds, reference, policy, **kw) -> tuple[dict, dict]:
+    """``policy``'s and ``reference``'s val results on the same episodes and sampling seeds
+    (``kw``: evaluate_agent's), asserting equal episode records."""
+    got, want = evaluate_agent(ds, "val", policy, **kw), evaluate_agent(ds, "val", reference, **kw)
+    assert got["episode_records"] == want["episode_records"]
+    return got, want
+
+
 # ---------------------------------------------------------------------- the same agent
 @pytest.mark.parametrize(("kind", "acting", "done_mask", "extra"), [
     ("bc", "sample", False, {}),
@@ -58,9 +66,7 @@ def test_policy_plays_as_the_state_id_agent(synthetic, kind, acting, done_mask, 
     agent_class, policy_class, _ = AGENTS[kind]
     model = _model(synthetic, **extra)
     kw = dict(runs=2, seed=3, acting=acting, done_mask=done_mask, resamples=0, episodes_limit=3 if done_mask else 12)
-    want = evaluate_agent(synthetic, "val", agent_class(model, synthetic), **kw)
-    got = evaluate_agent(synthetic, "val", policy_class(model), **kw)
-    assert got["episode_records"] == want["episode_records"]
+    got, want = played_alike(synthetic, agent_class(model, synthetic), policy_class(model), **kw)
     assert got["overall"] == want["overall"] and got["acting"] == acting and got["done_mask"] is done_mask
 
 
@@ -73,8 +79,7 @@ def test_policy_plays_as_the_state_id_agent_everywhere(synthetic, kind, acting, 
     for extra in ({}, {"action_feedback": True}):
         model = _model(synthetic, **extra)
         kw = dict(runs=2, seed=5, acting=acting, done_mask=done_mask, resamples=0)
-        want = evaluate_agent(synthetic, "val", agent_class(model, synthetic), **kw)
-        assert evaluate_agent(synthetic, "val", policy_class(model), **kw)["episode_records"] == want["episode_records"]
+        played_alike(synthetic, agent_class(model, synthetic), policy_class(model), **kw)
 
 
 def test_cli_checkpoint_scores_as_the_state_id_agent(synthetic_dataset, synthetic, tmp_path, capsys):

@@ -28,7 +28,7 @@ from toolkit.testing import small_model, write_checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from test_models import make_obs  # noqa: E402
-from test_policy import _Trace  # noqa: E402
+from test_policy import _Trace, played_alike  # noqa: E402
 
 SMALL = dict(feature_channels=16, feature_hw=(2, 3), appearance_dim=8, hidden=32, bc_hidden=32, precision="fp32",
              variant="savn", seq_len=1, lstm_layers=1, bc_prior=False, goal_head=False)
@@ -203,11 +203,10 @@ def test_the_policy_plays_as_the_state_id_agent(synthetic, acting, done_mask, ex
     model = savn_for(synthetic, **extra)
     shared = shared_copy(model)
     kw = dict(runs=2, seed=3, acting=acting, done_mask=done_mask, resamples=0, episodes_limit=limit)
-    want = evaluate_agent(synthetic, "val", StateIdSAVN(model, synthetic, "savn"), **kw)
     policy = Seen(model)
     policy.seen = []
-    got = evaluate_agent(synthetic, "val", policy, **kw)
-    assert got["episode_records"] == want["episode_records"] and got["overall"] == want["overall"]
+    got, want = played_alike(synthetic, StateIdSAVN(model, synthetic, "savn"), policy, **kw)
+    assert got["overall"] == want["overall"]
     assert max(policy.seen) == 1  # rows adapted
     assert all(torch.equal(p, shared[n]) for n, p in model.named_parameters())
 
@@ -219,9 +218,7 @@ def test_the_policy_plays_as_the_state_id_agent_everywhere(synthetic, acting, do
     for extra in ({}, {"action_feedback": True, "seq_len": 2}):
         model = savn_for(synthetic, "channels=8", "every=2", "inner_steps=3", "inner_lr=0.5", **extra)
         kw = dict(runs=2, seed=5, acting=acting, done_mask=done_mask, resamples=0, episodes_limit=8)
-        want = evaluate_agent(synthetic, "val", StateIdSAVN(model, synthetic, "savn"), **kw)
-        assert evaluate_agent(synthetic, "val", SelfAdaptingPolicy(model), **kw)["episode_records"] == \
-            want["episode_records"], extra
+        played_alike(synthetic, StateIdSAVN(model, synthetic, "savn"), SelfAdaptingPolicy(model), **kw)
 
 
 def test_episode_start_gives_a_row_the_shared_weights_again(synthetic):
