@@ -43,13 +43,14 @@ def smoke_dataset(tmp_path_factory) -> Path:
 @pytest.fixture
 def cheap_detector(monkeypatch):
     """The learned detector's training made cheap enough for the test tier (one room, few
-    frames and steps), for builds of ``toolkit.testing.tiny_learned_recipe``; the module
+    frames and epochs), for builds of ``toolkit.testing.tiny_learned_recipe``; the module
     ``toolkit.offline.detector``."""
     from toolkit.offline import detector
 
     monkeypatch.setattr(detector, "TRAIN_ROOMS", 1)
-    monkeypatch.setattr(detector, "TRAIN_FRAMES", 40)
-    monkeypatch.setattr(detector, "TRAIN_STEPS", 20)
+    monkeypatch.setattr(detector, "TRAIN_FRAMES", 100)
+    monkeypatch.setattr(detector, "TRAIN_EPOCHS", 10)
+    monkeypatch.setattr(detector, "BATCH_SIZE", 8)
     return detector
 
 

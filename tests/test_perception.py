@@ -244,8 +244,6 @@ LEARNED = tiny_learned_recipe()
 
 @pytest.mark.slow  # renders and trains twice
 def test_detector_trains_on_training_rooms_only(cheap_detector, monkeypatch):
-    from toolkit.offline.perception import Backbone
-
     rendered = []
     real = cheap_detector.sample_states
 
@@ -260,11 +258,11 @@ def test_detector_trains_on_training_rooms_only(cheap_detector, monkeypatch):
     from toolkit.offline.presets import scene_plan
 
     held_out = {seed for _, _, split, seed in scene_plan(cfg) if split != "train"}
-    det = cheap_detector.train_detector(cfg, Backbone("random", 0))
+    det = cheap_detector.train_detector(cfg)
     assert rendered and not set(rendered) & held_out
     assert all("_train_" in sid for sid in det.identity["train_scenes"])
     # the same recipe with other counts trains the same detector (rooms of a recipe are shared)
-    again = cheap_detector.train_detector(replace(cfg, train_scenes=1, val_scenes=0), Backbone("random", 0))
+    again = cheap_detector.train_detector(replace(cfg, train_scenes=1, val_scenes=0))
     assert again.identity["sha256"] == det.identity["sha256"]
 
 
@@ -312,7 +310,7 @@ def test_learned_build_resumes_bit_identically(cheap_detector, tmp_path):
                 mine = score[s][label[s] == c]
                 assert present[s, c] == bool(len(mine)) and conf[s, c] == (mine.max() if len(mine) else 0)
     resumed = tmp_path / "resumed.h5"
-    detector = cheap_detector.train_detector(LEARNED, build_mod._backbone(LEARNED))
+    detector = cheap_detector.train_detector(LEARNED)
 
     class Interrupted:
         def __init__(self, source):

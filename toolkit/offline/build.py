@@ -129,7 +129,8 @@ def render_scene(task: SceneTask, cfg: BuildConfig, device: str = "cpu", detecto
             frames = [world.render(float(x), float(z), int(r), int(h)) for x, z, r, h in states[start:stop]]
             timing["render"] += time.perf_counter() - t
             t = time.perf_counter()
-            l2, l3, l4 = backbone.maps(np.stack([f.rgb for f in frames]))
+            rgb = np.stack([f.rgb for f in frames])
+            _, l3, l4 = backbone.maps(rgb)
             timing["backbone"] += time.perf_counter() - t
             t = time.perf_counter()
             if features is None:
@@ -138,7 +139,7 @@ def render_scene(task: SceneTask, cfg: BuildConfig, device: str = "cpu", detecto
                 if learned:
                     cand_appearance = np.zeros((s, MAX_CANDIDATES, l3.shape[1]), np.float16)
             features[start:stop] = l4
-            prob = detector.probabilities((l2, l3, l4)) if learned else None
+            prob = detector.probabilities(rgb) if learned else None
             for k, frame in enumerate(frames):
                 i = start + k
                 if learned:  # rows from the detector's candidates; goals from the renderer
@@ -295,7 +296,7 @@ def build_dataset(cfg: BuildConfig, out: Path, workers: int = 1, shard: tuple[in
         from toolkit.offline.detector import train_detector
 
         t = time.perf_counter()
-        detector = train_detector(cfg, _backbone(cfg, device), progress=progress)
+        detector = train_detector(cfg, progress=progress)
         detector_s = time.perf_counter() - t
     source = BuildSource(cfg, shard, device, detector)
     try:
@@ -310,7 +311,7 @@ def build_dataset(cfg: BuildConfig, out: Path, workers: int = 1, shard: tuple[in
 
         t = time.perf_counter()
         out_summary["detector"] = {"identity": detector.identity, "train_s": detector_s,
-                                   "quality": detector_quality(cfg, detector, _backbone(cfg, device))}
+                                   "quality": detector_quality(cfg, detector)}
         out_summary["detector"]["quality_s"] = time.perf_counter() - t
     return out_summary
 

@@ -1,28 +1,35 @@
-"""The learned detector of ``learned`` perception: a light head on the build's backbone maps.
+"""The learned detector of ``learned`` perception: a small fully convolutional network on the frame.
 
 Trained once per build, before any scene is detected, on frames of the **training rooms
-only** (:func:`training_frames`), with the renderer's segmentation as labels; then run over
-every state of every split. The head is a softmax over the 22 categories and background on
-each cell of ResNet18's layer2 grid (stride 8), reading the cell's layer2 vector and the
-layer3 and layer4 vectors above it (maps the build computes anyway). A frame's candidates are the connected regions of cells that agree
-on a category (:func:`decode`): a box, the best cell's probability as score, the region's
-area; up to :data:`MAX_CANDIDATES` per frame, best first. So a category can be missed (no
-cell wins), confused (cells won by another), doubled (two regions) or hallucinated, and the
-node rows are filled from the candidates by the rule every mode shares
-(``toolkit.offline.perception.choose_rows``).
+only** (:func:`training_rooms`), with the renderer's segmentation as labels; then run over
+every state of every split. The network (:func:`network`) reads the RGB frame and gives a
+softmax over the 22 categories and background on each cell of a stride-4 grid (32 x 32 at
+128 px): three stride-2 convolutions, two dilated ones for context at stride 8, upsampled and
+joined with the stride-4 map, a 3x3 and a 1x1 head. A frame's candidates are the connected
+regions of cells that agree on a category (:func:`decode`): a box, the best cell's
+probability as score, the region's area; up to :data:`MAX_CANDIDATES` per frame, best first.
+So a category can be missed (no cell wins), confused (cells won by another), doubled (two
+regions) or hallucinated, and the node rows are filled from the candidates by the rule every
+mode shares (``toolkit.offline.perception.choose_rows``). Each candidate's appearance
+feature is the build's backbone (layer3) pooled in its box, as for every perception.
 
-Deterministic: training frames are a seeded draw, maps are rounded to float16 (as the file
-stores them) before training, and training is full-batch Adam in one thread from a seeded
-start, so every run of a recipe (a resumed build, a shard on another host) trains the same
-weights; their sha256 is the detector's identity in the file's ``perception`` attribute and
-in the observation contract.
+Why a network of its own: the build's backbone is a randomly initialized ResNet18 (no
+weights are downloaded), and a linear head on its maps (this module's version 1) reached
+mAP@0.5 0.008 on the ``realistic`` recipe's val rooms; this network, trained on the same
+2,992 frames, reaches 0.124 (docs/dataset.md, "Perception").
+
+Deterministic: training frames are a seeded draw, and training is seeded minibatch Adam in
+one thread, so every run of a recipe (a resumed build, a shard on another host with the same
+torch) trains the same weights; their sha256 is the detector's identity in the file's
+``perception`` attribute and in the observation contract. Probabilities are rounded to
+float16 before decoding, as the file stores maps, so a thread count's rounding does not reach
+the candidates.
 """
 
 from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,50 +37,78 @@ from toolkit.constants import NUM_CATEGORIES
 from toolkit.offline.schema import MAX_CANDIDATES
 
 # MAX_CANDIDATES: candidates per frame (DETR keeps 100 at 300 px; these frames are 32-128 px)
-DETECTOR_VERSION = 1
+DETECTOR_VERSION = 2
 TRAIN_ROOMS = 4  # training rooms per room type the detector learns from
 TRAIN_FRAMES = 3000  # frames drawn from them, evenly per room
-MAX_CELLS = 40_000  # training cells: every object cell, background cells drawn up to this
-TRAIN_STEPS = 150  # full-batch Adam steps
-LEARNING_RATE = 0.1
-WEIGHT_DECAY = 1e-4
+TRAIN_EPOCHS = 16
+BATCH_SIZE = 64
+LEARNING_RATE = 3e-3  # the one-cycle schedule's peak
+STRIDE = 4  # pixels per grid cell
+WIDTHS = (16, 32, 64)  # channels at strides 2, 4, 8
 CELL_SHARE = 0.25  # a cell is labelled with the category covering at least this share of it
 MIN_SCORE = 0.3  # cells whose winning probability is below this are background
 BACKGROUND = NUM_CATEGORIES  # the head's last class
 SIZE_BINS = (("small", 0.0, 0.01), ("medium", 0.01, 0.1), ("large", 0.1, 1.01))  # box area, fraction of the image
 
 
-@dataclass(frozen=True)
+def network():
+    """The untrained cell network (a ``torch.nn.Module``: (B, 3, H, W) normalized RGB ->
+    (B, 23, ceil(H / 4), ceil(W / 4)) logits)."""
+    import torch
+    from torch import nn
+
+    a, b, c = WIDTHS
+
+    class CellNet(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.fine = nn.Sequential(nn.Conv2d(3, a, 3, 2, 1), nn.ReLU(), nn.Conv2d(a, b, 3, 2, 1), nn.ReLU())
+            self.coarse = nn.Sequential(nn.Conv2d(b, c, 3, 2, 1), nn.ReLU(),
+                                        nn.Conv2d(c, c, 3, 1, 1), nn.ReLU(),
+                                        nn.Conv2d(c, c, 3, 1, 2, dilation=2), nn.ReLU())
+            self.head = nn.Sequential(nn.Conv2d(b + c, 48, 3, 1, 1), nn.ReLU(), nn.Conv2d(48, BACKGROUND + 1, 1))
+
+        def forward(self, x):
+            fine = self.fine(x)
+            coarse = nn.functional.interpolate(self.coarse(fine), size=fine.shape[2:], mode="nearest")
+            return self.head(torch.cat([fine, coarse], 1))
+
+    return CellNet()
+
+
+def normalized(rgb: np.ndarray):
+    """(B, H, W, 3) uint8 frames as the network's (B, 3, H, W) float32 input."""
+    import torch
+
+    return (torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float() / 255.0 - 0.5) / 0.25
+
+
 class CellDetector:
-    """A trained head: per-cell standardisation and a linear map to 23 logits (picklable)."""
+    """A trained network: its weights (numpy, picklable to build workers) and identity."""
 
-    mean: np.ndarray  # (D,) float32
-    scale: np.ndarray  # (D,) float32
-    weight: np.ndarray  # (D, 23) float32
-    bias: np.ndarray  # (23,) float32
-    identity: dict  # JSON-able: arch, version, training frames and scenes, sha256
+    def __init__(self, state: dict[str, np.ndarray], identity: dict):
+        self.state, self.identity = state, identity  # identity: JSON-able: arch, version, frames, scenes, sha256
+        self._net = None
 
-    def probabilities(self, maps: tuple[np.ndarray, ...]) -> np.ndarray:
-        """(B, 23, gh, gw) class probabilities from the backbone's (layer2, layer3, layer4) maps."""
-        x = (cell_features(maps) - self.mean) / self.scale  # (B, gh, gw, D)
-        logits = x @ self.weight + self.bias  # (B, gh, gw, 23)
-        logits -= logits.max(axis=-1, keepdims=True)
-        p = np.exp(logits)
-        p /= p.sum(axis=-1, keepdims=True)
-        return p.transpose(0, 3, 1, 2)
+    def __getstate__(self):
+        return {"state": self.state, "identity": self.identity}
 
+    def __setstate__(self, d):
+        self.__init__(d["state"], d["identity"])
 
-def cell_features(maps: tuple[np.ndarray, ...]) -> np.ndarray:
-    """(B, gh, gw, 128 + 256 + 512): each cell of the first map (layer2) with the cells of
-    the coarser maps above it (nearest upsampling), rounded to float16 as the file stores maps."""
-    _, _, gh, gw = maps[0].shape
-    parts = []
-    for m in maps:
-        rows = np.minimum(np.arange(gh) * m.shape[2] // gh, m.shape[2] - 1)
-        cols = np.minimum(np.arange(gw) * m.shape[3] // gw, m.shape[3] - 1)
-        parts.append(m[:, :, rows][:, :, :, cols])
-    x = np.concatenate(parts, axis=1).astype(np.float16).astype(np.float32)
-    return x.transpose(0, 2, 3, 1)
+    def probabilities(self, rgb: np.ndarray, batch: int = 128) -> np.ndarray:
+        """(B, 23, ceil(H / 4), ceil(W / 4)) float32 class probabilities of (B, H, W, 3) uint8 frames,
+        rounded to float16."""
+        import torch
+
+        if self._net is None:
+            self._net = network().eval()
+            self._net.load_state_dict({k: torch.from_numpy(v) for k, v in self.state.items()})
+        out = []
+        with torch.inference_mode():
+            for start in range(0, len(rgb), batch):
+                out.append(torch.softmax(self._net(normalized(rgb[start:start + batch])), 1).numpy())
+        return np.concatenate(out).astype(np.float16).astype(np.float32)
 
 
 def cell_labels(category: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
@@ -159,68 +194,61 @@ def render_states(spec, states, image_size: int):
         return [world.render(float(x), float(z), int(r), int(h)) for x, z, r, h in states]
 
 
-def train_detector(cfg, backbone, progress: bool = False) -> CellDetector:
+def train_detector(cfg, progress: bool = False) -> CellDetector:
     """The detector of ``cfg``'s recipe, trained on frames of its training rooms
-    (:func:`training_frames`) through ``backbone`` (``toolkit.offline.perception.Backbone``)."""
+    (:func:`training_rooms`): seeded minibatch Adam with a one-cycle schedule, horizontal
+    flips, cross-entropy per cell with class weights that balance background against the
+    objects, in one thread."""
     import torch
 
     t0 = time.perf_counter()
     rooms = training_rooms(cfg)
     per_room = max(1, TRAIN_FRAMES // len(rooms))
-    xs, ys = [], []
-    used = 0
+    rgb, labels = [], []
+    side = -(-cfg.image_size // STRIDE)  # the network's grid: two stride-2 convolutions, padded
+    grid = (side, side)
     for _, room_type, split, seed in rooms:
         assert split == "train"
         spec, states, pick = sample_states(cfg, room_type, seed, per_room, salt=7)
-        frames = render_states(spec, states[pick], cfg.image_size)
-        used += len(frames)
-        for start in range(0, len(frames), 128):
-            chunk = frames[start:start + 128]
-            maps = backbone.maps(np.stack([f.rgb for f in chunk]))
-            x = cell_features(maps)
-            xs.append(x.reshape(-1, x.shape[-1]))
-            ys.append(np.stack([cell_labels(f.category, maps[0].shape[2:]) for f in chunk]).ravel())
+        for f in render_states(spec, states[pick], cfg.image_size):
+            rgb.append(f.rgb)
+            labels.append(cell_labels(f.category, grid))
     render_s = time.perf_counter() - t0
-    x = np.concatenate(xs)
-    y = np.concatenate(ys)
-    # every object cell, and a seeded draw of background cells up to MAX_CELLS in all
-    objects = np.flatnonzero(y != BACKGROUND)
-    background = np.flatnonzero(y == BACKGROUND)
-    keep = max(0, min(len(background), MAX_CELLS - len(objects)))
-    rng = np.random.default_rng([cfg.seed, 13])
-    rows = np.sort(np.concatenate([objects, rng.choice(background, size=keep, replace=False)]))
-    x, y = x[rows], y[rows]
-    mean = x.mean(axis=0, dtype=np.float64).astype(np.float32)
-    scale = (x.std(axis=0, dtype=np.float64) + 1e-3).astype(np.float32)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread: the same sums in the same order on every run
     try:
+        torch.manual_seed(cfg.seed)
+        net = network()
+        x, y = normalized(np.stack(rgb)), torch.from_numpy(np.stack(labels))
+        counts = torch.bincount(y.ravel(), minlength=BACKGROUND + 1).float()
+        class_w = torch.where(counts > 0, counts.sum() / (counts.clamp(min=1) * (counts > 0).sum()), 0.0).sqrt()
+        batches = max(1, len(x) // BATCH_SIZE)
+        opt = torch.optim.Adam(net.parameters(), lr=LEARNING_RATE)
+        schedule = torch.optim.lr_scheduler.OneCycleLR(opt, LEARNING_RATE, total_steps=TRAIN_EPOCHS * batches)
         gen = torch.Generator().manual_seed(cfg.seed)
-        xt = torch.from_numpy((x - mean) / scale)
-        yt = torch.from_numpy(y)
-        d = xt.shape[1]
-        weight = (torch.randn(d, BACKGROUND + 1, generator=gen) * 0.01).requires_grad_()
-        bias = torch.zeros(BACKGROUND + 1, requires_grad=True)
-        # class weights: background covers most cells; balance it against the objects
-        counts = torch.bincount(yt, minlength=BACKGROUND + 1).float()
-        class_w = torch.where(counts > 0, counts.sum() / (counts.clamp(min=1) * (counts > 0).sum()), 0.0)
-        opt = torch.optim.Adam([weight, bias], lr=LEARNING_RATE)
-        for _ in range(TRAIN_STEPS):
-            opt.zero_grad(set_to_none=True)
-            loss = torch.nn.functional.cross_entropy(xt @ weight + bias, yt, weight=class_w.sqrt())
-            (loss + WEIGHT_DECAY * weight.pow(2).sum()).backward()
-            opt.step()
-        w, b = weight.detach().numpy().copy(), bias.detach().numpy().copy()
+        for _ in range(TRAIN_EPOCHS):
+            order = torch.randperm(len(x), generator=gen)
+            for i in range(batches):
+                idx = order[i * BATCH_SIZE:(i + 1) * BATCH_SIZE]
+                flip = torch.rand(len(idx), generator=gen) < 0.5
+                xb = torch.where(flip[:, None, None, None], x[idx].flip(-1), x[idx])
+                yb = torch.where(flip[:, None, None], y[idx].flip(-1), y[idx])
+                loss = torch.nn.functional.cross_entropy(net(xb), yb, weight=class_w)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                schedule.step()
+        state = {k: v.detach().numpy().copy() for k, v in net.state_dict().items()}
     finally:
         torch.set_num_threads(threads)
-    digest = hashlib.sha256(b"".join(a.tobytes() for a in (mean, scale, w, b))).hexdigest()[:16]
-    identity = {"arch": "cell-linear", "version": DETECTOR_VERSION, "maps": "resnet18 layer2+layer3+layer4",
-                "max_candidates": MAX_CANDIDATES, "train_frames": used,
-                "train_scenes": [row[0] for row in rooms], "train_cells": int(len(y)), "sha256": digest}
+    digest = hashlib.sha256(b"".join(state[k].tobytes() for k in sorted(state))).hexdigest()[:16]
+    identity = {"arch": "cell-cnn", "version": DETECTOR_VERSION, "input": "rgb", "stride": STRIDE,
+                "max_candidates": MAX_CANDIDATES, "train_frames": len(rgb), "epochs": TRAIN_EPOCHS,
+                "train_scenes": [row[0] for row in rooms], "sha256": digest}
     if progress:
-        print(f"detector: trained on {used} frames of {len(rooms)} training rooms in "
-              f"{time.perf_counter() - t0:.0f}s (rendering and backbone {render_s:.0f}s)")
-    return CellDetector(mean, scale, w, b, identity)
+        print(f"detector: trained on {len(rgb)} frames of {len(rooms)} training rooms in "
+              f"{time.perf_counter() - t0:.0f}s (rendering {render_s:.0f}s)")
+    return CellDetector(state, identity)
 
 
 # ---------------------------------------------------------------------- quality
@@ -264,7 +292,7 @@ def match_frame(cands: dict, truth: dict, threshold: float = 0.5) -> tuple[np.nd
     return hits, found
 
 
-def detector_quality(cfg, detector: CellDetector, backbone, split: str = "val", frames: int = 1000) -> dict:
+def detector_quality(cfg, detector: CellDetector, split: str = "val", frames: int = 1000) -> dict:
     """mAP@0.5 over the categories present, and recall per category and size bin
     (:data:`SIZE_BINS`, by true box area), on a seeded draw of ``frames`` states of the
     ``split`` rooms of ``cfg``'s plan; ground truth is every visible instance's exact box."""
@@ -284,7 +312,7 @@ def detector_quality(cfg, detector: CellDetector, backbone, split: str = "val", 
         batch = render_states(spec, states[pick], cfg.image_size)
         for start in range(0, len(batch), 128):
             chunk = batch[start:start + 128]
-            prob = detector.probabilities(backbone.maps(np.stack([f.rgb for f in chunk])))
+            prob = detector.probabilities(np.stack([f.rgb for f in chunk]))
             for k, f in enumerate(chunk):
                 used += 1
                 cands = decode(prob[k], f.depth)

@@ -134,7 +134,7 @@ class Backbone:
         return self.maps(rgb)[1:]
 
     def maps(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(layer2, layer3, layer4) maps: layer2 (stride 8) is the learned detector's grid."""
+        """(layer2, layer3, layer4) maps."""
         import torch
 
         from toolkit.device import to_device
