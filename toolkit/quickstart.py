@@ -36,7 +36,7 @@ from toolkit.models.registry import MODEL_LABELS, MODEL_NAMES
 # rounds train on the whole aggregate (a replay ratio above the aggregate's), as measured there.
 # standard's is toolkit pretrain's defaults (benchmarks/bench_recipe.py's "new" recipe).
 BUDGETS = {
-    "smoke": {"pretrain_episodes": 3000, "pretrain_epochs": 1, "dagger": 2, "dagger_episodes": 1500,
+    "smoke": {"pretrain_episodes": 2000, "pretrain_epochs": 1, "dagger": 2, "dagger_episodes": 1000,
               "dagger_replay": 1000.0, "finetune_steps": 12000, "eval_every": 500, "runs": 3},
     "standard": {"pretrain_episodes": 6000, "pretrain_epochs": 1, "dagger": 4, "dagger_episodes": 2000,
                  "dagger_replay": 1.0, "finetune_steps": 40000, "eval_every": 1000, "runs": 3},
