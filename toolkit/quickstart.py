@@ -32,8 +32,9 @@ from toolkit.models.registry import MODEL_LABELS, MODEL_NAMES
 # Pretraining is behaviour cloning on expert trajectories followed by DAgger rounds; A3C then
 # trains the policy (LSTM, actor, critic) alone, on top of the frozen pretrained extractor and
 # behaviour-cloning head, at toolkit finetune's --lr after a 10-update value warm-up. smoke's
-# budget keeps the whole quick start within about 5 minutes on 2 cores (README.md); its DAgger
-# rounds train on the whole aggregate (a replay ratio above the aggregate's), as measured there.
+# budget keeps the whole quick start within 5 minutes on 2 cores (README.md; chosen on smoke's
+# val rooms, docs/performance.md); its DAgger rounds train on the whole aggregate (a replay
+# ratio above the aggregate's).
 # standard's is toolkit pretrain's defaults (benchmarks/bench_recipe.py's "new" recipe).
 BUDGETS = {
     "smoke": {"pretrain_episodes": 2000, "pretrain_epochs": 1, "dagger": 2, "dagger_episodes": 1000,
