@@ -335,3 +335,27 @@ def test_learned_build_resumes_bit_identically(cheap_detector, tmp_path):
             for name, item in a["scenes"][sid].items():
                 if isinstance(item, h5py.Dataset):
                     np.testing.assert_array_equal(item[()], b["scenes"][sid][name][()], err_msg=f"{sid}/{name}")
+
+
+def test_detector_grid_and_pickle():
+    """The network's grid is the one training labels (ceil(size / 4), odd sizes too), and a
+    detector sent to a build worker (pickled) gives the same float16-rounded probabilities."""
+    import pickle
+
+    import torch
+
+    from toolkit.offline.detector import BACKGROUND, STRIDE, CellDetector, network
+
+    torch.manual_seed(0)
+    state = {k: v.detach().numpy().copy() for k, v in network().state_dict().items()}
+    det = CellDetector(state, {"sha256": "x"})
+    rng = np.random.default_rng(0)
+    for size in (32, 50, 128):
+        rgb = rng.integers(0, 256, (3, size, size, 3), dtype=np.uint8)
+        prob = det.probabilities(rgb, batch=2)
+        side = -(-size // STRIDE)
+        assert prob.shape == (3, BACKGROUND + 1, side, side)
+        np.testing.assert_allclose(prob.sum(axis=1), 1.0, atol=1e-2)
+        assert np.array_equal(prob, prob.astype(np.float16).astype(np.float32))
+        again = pickle.loads(pickle.dumps(det))
+        assert again._net is None and np.array_equal(again.probabilities(rgb, batch=2), prob)
