@@ -21,7 +21,7 @@ Two checks use what a checkpoint records about its dataset:
   seed included), image size and perception (mode, node-row rule, the learned detector:
   ``toolkit.offline.perception.contract_perception``). The rooms (their seed, counts, room
   types) and the noise levels of noisy perception may differ: that is how an agent is
-  scored on fresh rooms. A checkpoint whose contract predates perception is not checked on it.
+  scored on fresh rooms. A checkpoint whose contract does not record perception is not checked on it.
   ``perception_shift=True`` (``toolkit evaluate --perception-shift``) waives the perception
   field alone, to score a model on node rows of another perception (the detector-quality
   dial); every shape and the backbone are still checked. :func:`perception_difference` says what
