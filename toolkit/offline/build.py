@@ -130,7 +130,7 @@ def render_scene(task: SceneTask, cfg: BuildConfig, device: str = "cpu", detecto
             timing["render"] += time.perf_counter() - t
             t = time.perf_counter()
             rgb = np.stack([f.rgb for f in frames])
-            _, l3, l4 = backbone.maps(rgb)
+            l3, l4 = backbone(rgb)
             timing["backbone"] += time.perf_counter() - t
             t = time.perf_counter()
             if features is None:

@@ -131,10 +131,7 @@ class Backbone:
         self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
 
     def __call__(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.maps(rgb)[1:]
-
-    def maps(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(layer2, layer3, layer4) maps."""
+        """(layer3, layer4) maps of (B, H, W, 3) uint8 frames."""
         import torch
 
         from toolkit.device import to_device
@@ -145,11 +142,10 @@ class Backbone:
             x = x.permute(0, 3, 1, 2).float() / 255.0
             x = (x - self._mean) / self._std
             x = m.maxpool(m.relu(m.bn1(m.conv1(x))))
-            l2 = m.layer2(m.layer1(x))
-            l3 = m.layer3(l2)
+            l3 = m.layer3(m.layer2(m.layer1(x)))
             l4 = m.layer4(l3)
         # float(): a no-op unless under autocast
-        return tuple(t.float().cpu().numpy() for t in (l2, l3, l4))
+        return tuple(t.float().cpu().numpy() for t in (l3, l4))
 
 
 # ---------------------------------------------------------------------- detections
