@@ -300,6 +300,10 @@ def test_build_dataset_options_come_from_flags_and_a_config_file(tmp_path, capsy
     options = _build_options(["--config", str(config), "--train-scenes", "7"])  # the flag wins
     recipe = options.recipe()
     assert (recipe.preset, recipe.train_scenes, recipe.keep_images) == ("standard", 7, True)
+    wide = _build_options(["--preset", "standard", "--test-scenes", "10"]).recipe()  # more test rooms only
+    assert (wide.train_scenes, wide.val_scenes, wide.test_scenes) == (6, 2, 10)
+    assert wide.recipe_fingerprint() == load_preset("standard").recipe_fingerprint()
+    assert _build_options(["--preset", "standard", "--val-scenes", "3"]).recipe().val_scenes == 3
     assert options.reuse == ("a.h5", "b.h5") and options.out_path(recipe) == Path("datasets/build/standard.h5")
     assert _build_options(["--no-keep-images"]).recipe().keep_images is False
     assert _build_options([]).recipe() == load_preset("smoke")  # every default is the recipe's

@@ -83,6 +83,12 @@ def test_counts_do_not_change_a_recipe_or_its_scenes():
     assert replace(ROOM, seed=1).recipe_fingerprint() != ROOM.recipe_fingerprint()
     small = {row[0]: row for row in scene_plan(ROOM)}
     assert all(small[row[0]] == row for row in scene_plan(big) if row[0] in small)
+    wide = replace(ROOM, test_scenes=ROOM.test_scenes + 2)  # more test rooms: the first ones kept
+    assert wide.recipe_fingerprint() == ROOM.recipe_fingerprint()
+    test_rows = [row for row in scene_plan(wide) if row[2] == "test"]
+    assert len(test_rows) == len([r for r in scene_plan(ROOM) if r[2] == "test"]) + 2 * len(ROOM.room_types)
+    assert all(small[row[0]] == row for row in test_rows if row[0] in small)
+    assert all(row in test_rows for row in small.values() if row[2] == "test")
 
 
 def test_standard_dial_presets_share_standards_held_out_rooms():

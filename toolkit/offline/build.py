@@ -33,7 +33,7 @@ from toolkit.constants import (
     NUM_CATEGORIES,
 )
 from toolkit.errors import CrgnavError
-from toolkit.offline.presets import BuildConfig, load_preset, scene_plan, split_counts
+from toolkit.offline.presets import COUNT_FIELDS, BuildConfig, load_preset, scene_plan, split_counts
 from toolkit.offline.writer import SceneData, dataset_attributes
 
 CHUNK = 128  # states rendered and passed through the backbone together
@@ -365,6 +365,10 @@ class BuildDatasetConfig:
     """scenes per room type, split 4:1:1 into train/val/test"""
     train_scenes: int | None = option(None, min=0, metavar="N")
     """training scenes per room type (val and test scenes stay the recipe's)"""
+    val_scenes: int | None = option(None, min=0, metavar="N")
+    """val scenes per room type (the other splits stay the recipe's)"""
+    test_scenes: int | None = option(None, min=0, metavar="N")
+    """test scenes per room type (the other splits stay the recipe's): more test rooms for tighter intervals"""
     reuse: tuple[str, ...] = option((), repeat=True, metavar="FILE", path=True)
     """copy the scenes this build shares with FILE (built from the same recipe, any scene counts)
     instead of building them; repeatable"""
@@ -399,8 +403,9 @@ class BuildDatasetConfig:
         overrides: dict = {}
         if self.scenes_per_type is not None:
             overrides.update(zip(("train_scenes", "val_scenes", "test_scenes"), split_counts(self.scenes_per_type)))
-        if self.train_scenes is not None:
-            overrides["train_scenes"] = self.train_scenes
+        for name in COUNT_FIELDS:
+            if getattr(self, name) is not None:
+                overrides[name] = getattr(self, name)
         for name in ("image_size", "seed", "backbone", "keep_images", "perception"):
             if getattr(self, name) is not None:
                 overrides[name] = getattr(self, name)
