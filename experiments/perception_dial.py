@@ -319,14 +319,15 @@ def write_report(out: Path, points: list[Point], agents: list[Agent], rows: list
                 cells.append("-")
                 continue
             iv = f" [{_pct(r['sr_interval'][0])}, {_pct(r['sr_interval'][1])}]" if r["sr_interval"] else ""
-            mark = "" if r["perception_differs"] else " *"
+            mark = " *" if r["trained_on"] is not None and not r["perception_differs"] else ""
             cells.append(f"{_pct(r['sr'])}{iv} / {r['spl']:.3f}{mark}")
         lines.append(f"| {agent.label} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + (
         f"\n\n{split.capitalize()} split; SR in % with its 95 % hierarchical bootstrap interval (rooms, then "
         "episodes), then SPL. Node rows: recall and precision against the categories with a visible instance, "
         f"over the {split} split's states. *: the agent scored on the perception it was trained on (the other "
-        "cells: toolkit evaluate --perception-shift).\n")
+        "cells: toolkit evaluate --perception-shift, on another perception or one the checkpoint does not "
+        "record).\n")
     changes = paired_changes(out, points, agents, rows, resamples, seed)
     if changes:
         text += (f"\n| Agent | Dataset | SR change against {points[0].label} [95% CI] | p |\n|---|---|---|---|\n"

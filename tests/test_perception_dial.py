@@ -85,6 +85,9 @@ def test_dial_scores_every_cell_once_and_draws_the_figure(dial, tmp_path, capsys
     table = (out / "perception_dial.md").read_text()
     assert "| CRG-TSR |" in table and "| Each level |" in table and "node rows" in table
     assert "SR change against oracle" in table
+    row = {agent: next(line for line in table.splitlines() if line.startswith(f"| {agent} |"))
+           for agent in ("CRG-TSR", "Each level")}  # the first table's rows: SR per dataset
+    assert row["CRG-TSR"].count(" *") == 1 and row["Each level"].count(" *") == 2  # * marks its own perception
     assert (out / "perception_dial.png").stat().st_size > 0
     stamp = {p: p.stat().st_mtime_ns for p in (out / "cells").rglob("*.json")}
     capsys.readouterr()
@@ -94,6 +97,14 @@ def test_dial_scores_every_cell_once_and_draws_the_figure(dial, tmp_path, capsys
     moved = [f"CRG-TSR={b}" if x == f"CRG-TSR={a}" else x for x in argv]  # another checkpoint, a scored label
     assert perception_dial.main(moved) == 2
     assert "scored for another checkpoint" in capsys.readouterr().err
+    import torch  # a checkpoint from before perception was recorded: no cell is marked as its own
+
+    old = torch.load(a, weights_only=False)
+    old.pop("observation_contract")
+    torch.save(old, tmp_path / "unrecorded.pt")
+    assert perception_dial.main([*argv, "--agent", f"Unrecorded={tmp_path / 'unrecorded.pt'}"]) == 0
+    table = (out / "perception_dial.md").read_text()
+    assert next(line for line in table.splitlines() if line.startswith("| Unrecorded |")).count(" *") == 0
 
 
 @pytest.mark.slow  # builds two PyBullet datasets of two bathrooms
