@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from toolkit.errors import CrgnavError
 from toolkit.offline.dataset import open_dataset
@@ -97,8 +98,7 @@ def test_dial_scores_every_cell_once_and_draws_the_figure(dial, tmp_path, capsys
     moved = [f"CRG-TSR={b}" if x == f"CRG-TSR={a}" else x for x in argv]  # another checkpoint, a scored label
     assert perception_dial.main(moved) == 2
     assert "scored for another checkpoint" in capsys.readouterr().err
-    import torch  # a checkpoint from before perception was recorded: no cell is marked as its own
-
+    # a checkpoint from before perception was recorded: no cell is marked as its own
     old = torch.load(a, weights_only=False)
     old.pop("observation_contract")
     torch.save(old, tmp_path / "unrecorded.pt")
