@@ -402,11 +402,8 @@ class BuildDatasetConfig:
         cfg = load_preset(self.preset)
         overrides: dict = {}
         if self.scenes_per_type is not None:
-            overrides.update(zip(("train_scenes", "val_scenes", "test_scenes"), split_counts(self.scenes_per_type)))
-        for name in COUNT_FIELDS:
-            if getattr(self, name) is not None:
-                overrides[name] = getattr(self, name)
-        for name in ("image_size", "seed", "backbone", "keep_images", "perception"):
+            overrides.update(zip(COUNT_FIELDS, split_counts(self.scenes_per_type)))
+        for name in (*COUNT_FIELDS, "image_size", "seed", "backbone", "keep_images", "perception"):
             if getattr(self, name) is not None:
                 overrides[name] = getattr(self, name)
         if self.noise:
