@@ -12,6 +12,9 @@ Tables (``--tables``, default all, in this order):
 - ``seq_len``     Table 4: L in {1, 2, 4, 6, 8}.
 - ``pretraining`` supplementary Table: pre-training data from the expert, from random walks
                   labelled by the expert, and none.
+- ``switches``    the recipe's own switches (goal head, target token, optimal-set loss, action
+                  feedback) one at a time, scored on the *val* split: the table the recipe's
+                  choices are made from (docs/design.md, "The recipe").
 
 Budget (``--budget``, see BUDGETS): on the 2-core CPU the ablation tables score the
 *pre-trained* (behaviour-cloning) agent of each variant, because a few minutes of A3C per row
@@ -47,7 +50,9 @@ from toolkit.provenance import seeds_recipe_note
 
 # Budgets. "cpu": toolkit pretrain's defaults (the recipe of docs/design.md, "Training":
 # 6,000 expert trajectories, 1 epoch, 4 DAgger rounds on their new samples plus as many
-# replayed; A3C on the policy alone); "cpu-2026-12-16": the recipe the Table 1 run of
+# replayed; A3C on the policy alone), scored by one sampled run on all of the test split
+# (standard's 2,400 episodes in 40 rooms: the rooms, not the sampling, set the interval) and
+# no greedy run; "cpu-2026-12-16": the recipe the Table 1 run of
 # docs/results.md used (12,000 trajectories, 3 epochs, 3 DAgger rounds of 4,000 on the whole
 # aggregate, every val episode after every epoch); "paper": the paper's scale, for a GPU
 # cluster and days; "tiny": a check that the campaign runs.
@@ -56,7 +61,8 @@ BUDGETS = {
                           "--dagger-episodes", "20", "--d-model", "32", "--heads", "2", "--layers", "1",
                           "--hidden", "32", "--ffn-dim", "32", "--bc-hidden", "32", "--baseline-dim", "32"],
              "finetune_steps": 400, "eval_every": 20, "eval_episodes": 16, "eval_runs": 2},
-    "cpu": {"pretrain": [], "finetune_steps": 40000, "eval_every": 1000, "eval_episodes": 0, "eval_runs": 3},
+    "cpu": {"pretrain": [], "finetune_steps": 40000, "eval_every": 1000, "eval_episodes": 0, "eval_runs": 1,
+            "greedy": False},
     "cpu-2026-12-16": {"pretrain": ["--episodes", "12000", "--epochs", "3", "--dagger", "3", "--dagger-episodes", "4000",
                                     "--dagger-replay", "1000", "--val-sr-episodes", "0"],
                        "finetune_steps": 40000, "eval_every": 1000, "eval_episodes": 0, "eval_runs": 3},
@@ -127,6 +133,10 @@ PRETRAIN: dict[str, list[str]] = {
     "L6": ["--seq-len", "6"],
     "L8": ["--seq-len", "8"],
     "random-walks": ["--trajectories", "random"],
+    "no-goal-head": ["--no-goal-head"],
+    "no-target-token": ["--no-target-token"],
+    "expert-loss": ["--loss", "expert"],
+    "action-feedback": ["--action-feedback"],
     "vtnet": VTNET_RECIPE,
 }
 # A3C jobs: key -> (pretraining job that initializes it, or None = from scratch; extra switches)
@@ -134,6 +144,7 @@ FINETUNE: dict[str, tuple[str | None, list[str]]] = {
     "full": ("full", []),
     "scratch": (None, ["--model", "crg-tsr"]),
     "baseline": ("baseline", []),
+    "detection": ("detection", []),
     "random-walks": ("random-walks", []),
     "we": (None, WE_RECIPE),
     "org": (None, ORG_RECIPE),
@@ -163,6 +174,7 @@ TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
         Row("Random", "random", paper="8.0 / 0.036"),
         Row("WE: word embedding + image features, A3C only (Wortsman et al. 2019)", "a3c:we", paper=PAPER_WE),
         Row("Detection-only MLP, pre-training only (a reference, not in the paper)", "bc:detection"),
+        Row("Detection-only MLP, pre-training + A3C (a reference, not in the paper)", "a3c:detection"),
         Row("Baseline pre-training only (behaviour cloning)", "bc:baseline"),
         Row("Baseline (pre-training + A3C)", "a3c:baseline", paper=PAPER_BASELINE),
         Row("CRG-TSR without pre-training (A3C only)", "a3c:scratch", paper=PAPER_SCRATCH),
@@ -196,7 +208,17 @@ TABLES: dict[str, tuple[str, tuple[str, ...], list[Row]]] = {
         Row("expert (Dijkstra), behaviour cloning", "bc:full"),
         Row("expert (Dijkstra) + A3C", "a3c:full", paper=PAPER_FULL),
     ]),
+    "switches": ("The recipe's switches (behaviour-cloning agents)", (), [
+        Row("the recipe (goal head, target token, optimal-set loss, no action feedback)", "bc:full"),
+        Row("without the goal head", "bc:no-goal-head"),
+        Row("without the target token (the paper's F)", "bc:no-target-token"),
+        Row("cross-entropy on the expert's action instead of the optimal-set loss", "bc:expert-loss"),
+        Row("with action feedback", "bc:action-feedback"),
+    ]),
 }
+# the split each table is scored on: the recipe's switches are chosen on the val rooms, so
+# their table never reads the test split
+SPLITS = {"switches": "val"}
 
 
 class Campaign:
@@ -221,8 +243,8 @@ class Campaign:
     def finetune_dir(self, seed: int, job: str) -> Path:
         return self.out / f"seed{seed}" / "finetune" / job
 
-    def eval_path(self, seed: int, agent: str, acting: str = "sample") -> Path:
-        return eval_path(self.out, seed, agent, acting)
+    def eval_path(self, seed: int, agent: str, acting: str = "sample", split: str = "test") -> Path:
+        return eval_path(self.out, seed, agent, acting, split)
 
     def pretrain(self, seed: int, job: str) -> Path:
         out = self.pretrain_dir(seed, job)
@@ -247,19 +269,21 @@ class Campaign:
                 *(["--resume"] if (out / "last.pt").exists() else [])])
         return out / "best.pt"
 
-    def evaluate(self, seed: int, agent: str, greedy: bool = True) -> None:
-        """Score ``agent`` on the test split: sampled actions (``eval_runs`` seeded runs) and,
-        for a neural agent and with ``greedy``, greedy actions (one run)."""
+    def evaluate(self, seed: int, agent: str, greedy: bool = True, split: str = "test") -> None:
+        """Score ``agent`` on ``split``: sampled actions (``eval_runs`` seeded runs) and, for a
+        neural agent and with ``greedy``, greedy actions (one run)."""
         kind, _, job = agent.partition(":")
+        greedy = greedy and self.budget.get("greedy", True)
         for acting in ("sample",) if kind == "random" or not greedy else ("sample", "greedy"):
-            path = self.eval_path(seed, agent, acting)
+            path = self.eval_path(seed, agent, acting, split)
             if path.exists():
                 continue
             spec = {"random": lambda: "random", "bc": lambda: str(self.pretrain(seed, job)),
                     "a3c": lambda: str(self.finetune(seed, job))}[kind]()
             runs = self.budget["eval_runs"] if acting == "sample" else 1
-            self._stage(f"evaluate {agent} seed {seed}" + ("" if acting == "sample" else " greedy"), [
-                "evaluate", "--dataset", str(self.dataset), "--split", "test", "--agent", spec,
+            what = ("" if acting == "sample" else " greedy") + ("" if split == "test" else f" on {split}")
+            self._stage(f"evaluate {agent} seed {seed}{what}", [
+                "evaluate", "--dataset", str(self.dataset), "--split", split, "--agent", spec,
                 "--seed", str(seed), "--acting", acting, "--runs", str(runs), "--json", str(path),
                 *model_switch(agent)])
 
@@ -278,37 +302,70 @@ def model_switch(agent: str) -> list[str]:
     return ["--model", switches[switches.index("--model") + 1]] if "--model" in switches else []
 
 
-def eval_path(out: Path, seed: int, agent: str, acting: str = "sample") -> Path:
-    suffix = "" if acting == "sample" else f"-{acting}"
+def eval_path(out: Path, seed: int, agent: str, acting: str = "sample", split: str = "test") -> Path:
+    suffix = ("" if acting == "sample" else f"-{acting}") + ("" if split == "test" else f"-{split}")
     return out / f"seed{seed}" / "eval" / f"{agent.replace(':', '-')}{suffix}.json"
 
 
 # ---------------------------------------------------------------------- tables
-def _cell(mean: float | None, std: float | None, percent: bool) -> str:
-    if mean is None:
-        return "-"
-    return f"{100 * mean:.1f}({100 * std:.1f})" if percent else f"{mean:.3f}({std:.3f})"
+# the row every other row of a table is compared with, episode by episode
+REFERENCE = {"main": "a3c:full", "components": "bc:full", "graph": "bc:full", "seq_len": "bc:full",
+             "pretraining": "a3c:full", "switches": "bc:full"}
+# bootstrap resamples of the tables rewritten after every job (the final table: --resamples)
+PROGRESS_RESAMPLES = 1000
 
 
-def row_result(out: Path, agent: str, seeds: list[int]) -> dict | None:
+def scored_files(out: Path, agent: str, seeds: list[int], split: str = "test") -> list[Path]:
+    """The evaluation files of ``agent`` on ``split``, one per training seed that has one."""
+    return [p for seed in seeds if (p := eval_path(out, seed, agent, split=split)).exists()]
+
+
+def seed_intervals(files: list[Path], resamples: int) -> dict:
+    """Per metric (SR, SPL) of the training seeds' files: the mean over seeds and episodes,
+    its 95 % hierarchical bootstrap interval (seeds, rooms, episodes within rooms) and each
+    seed's mean. A CrgnavError if a file has no per-episode records."""
+    from toolkit.compare import load_groups
+    from toolkit.stats import bootstrap_mean
+
+    paired = load_groups([",".join(map(str, files))], min_groups=1)
+    out = {}
+    for metric in ("sr", "spl"):
+        values = paired.groups[0].values(metric)  # (S, E)
+        iv = bootstrap_mean(values, paired.rooms, resamples=resamples, seed=0)
+        out[metric] = {"mean": iv.mean, "low": iv.low, "high": iv.high, "per_seed": values.mean(1).tolist()}
+    return out
+
+
+def paired_with(reference: list[Path], files: list[Path], resamples: int) -> dict:
+    """SR and SPL of ``files`` minus ``reference`` on the same episodes (toolkit compare):
+    per metric the difference, its 95 % interval, p-value and minimum detectable effect."""
+    from toolkit.compare import compare, load_groups
+
+    paired = load_groups([",".join(map(str, reference)), ",".join(map(str, files))])
+    row = compare(paired, resamples=resamples)["comparisons"][0]
+    return {m: {k: row[m][k] for k in ("difference", "low", "high", "p_value", "mde")} for m in ("sr", "spl")}
+
+
+def row_result(out: Path, agent: str, seeds: list[int], resamples: int = PROGRESS_RESAMPLES,
+               split: str = "test") -> dict | None:
     """Aggregate of ``agent`` over the seeds that have a score (None if none has): the mean
-    and sample std over every sampled evaluation run of every seed; ``sr_greedy``, the mean
-    greedy SR over the seeds that have one."""
-    runs, accs, greedy, recipes = [], [], [], []
+    and sample std over every sampled evaluation run of every seed; SoftSPL and the distance
+    to success (means over the seeds); ``intervals``, the hierarchical bootstrap of
+    :func:`seed_intervals` (absent, with ``interval_note``, for files without per-episode
+    records); ``sr_greedy``, the mean greedy SR over the seeds that have one."""
+    runs, accs, greedy, recipes, extra = [], [], [], [], []
     kind, _, job = agent.partition(":")
-    seeds_scored = 0
-    for seed in seeds:
-        path = eval_path(out, seed, agent)
-        if not path.exists():
-            continue
-        seeds_scored += 1
+    files = scored_files(out, agent, seeds, split)
+    for path in files:
         data = json.loads(path.read_text())
         recipes.append((data.get("provenance") or {}).get("recipe_hash"))
+        extra.append(data["overall"])
         for run in data["per_run"]:
             runs.append({"overall": run | {"episodes": data["overall"]["episodes"],
                                            "episodes_l5": data["overall"]["episodes_l5"]},
                          "per_room_type": {}})
-        greedy_path = eval_path(out, seed, agent, "greedy")
+        seed = int(path.parent.parent.name[4:])
+        greedy_path = eval_path(out, seed, agent, "greedy", split)
         if greedy_path.exists():
             greedy.append(json.loads(greedy_path.read_text())["overall"]["sr"])
         pre = out / f"seed{seed}" / "pretrain" / job / "results.json"
@@ -317,8 +374,16 @@ def row_result(out: Path, agent: str, seeds: list[int]) -> dict | None:
     if not runs:
         return None
     agg = aggregate_runs(runs)["overall"]
-    agg["seeds"] = seeds_scored
+    agg["seeds"] = len(files)
     agg["runs"] = len(runs)
+    for key in ("soft_spl", "dts", "dts_m"):
+        values = [o[key] for o in extra if o.get(key) is not None]
+        if values:
+            agg[key] = sum(values) / len(values)
+    try:
+        agg["intervals"] = seed_intervals(files, resamples)
+    except CrgnavError as exc:
+        agg["interval_note"] = str(exc)
     agg["recipe_hashes"] = sorted({h for h in recipes if h is not None})
     warning = seeds_recipe_note(recipes, "seeds")
     if warning:
@@ -330,6 +395,22 @@ def row_result(out: Path, agent: str, seeds: list[int]) -> dict | None:
         agg["val_accuracy"] = mean
         agg["val_accuracy_std"] = (sum((a - mean) ** 2 for a in accs) / (len(accs) - 1)) ** 0.5 if len(accs) > 1 else 0.0
     return agg
+
+
+def _interval_cell(agg: dict, metric: str, percent: bool) -> str:
+    """``mean [low, high]`` (the bootstrap interval), or the mean alone without one."""
+    scale, fmt = (100, ".1f") if percent else (1, ".3f")
+    iv = (agg.get("intervals") or {}).get(metric)
+    if iv is None:
+        return f"{scale * agg[metric]:{fmt}}"
+    return f"{scale * iv['mean']:{fmt}} [{scale * iv['low']:{fmt}}, {scale * iv['high']:{fmt}}]"
+
+
+def _difference_cell(diff: dict | None) -> str:
+    if diff is None:
+        return "-"
+    d = diff["sr"]
+    return f"{100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}], p {d['p_value']:.2g}"
 
 
 FAILURE_COLUMNS = (("success", "Success"), ("done_not_goal", "Done off goal"),
@@ -359,39 +440,61 @@ def failure_table(out: Path, seeds: list[int], rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def write_tables(out: Path, seeds: list[int], names: list[str]) -> str:
+def write_tables(out: Path, seeds: list[int], names: list[str], resamples: int = PROGRESS_RESAMPLES) -> str:
     parts, data = [], {}
     for name in names:
         title, mark_cols, rows = TABLES[name]
-        header = ["Method", *mark_cols, "Seeds", "SR (ALL)", "SPL (ALL)", "SR (L_opt>=5)", "SPL (L_opt>=5)",
+        reference = REFERENCE[name]
+        split = SPLITS.get(name, "test")
+        if split != "test":
+            title += f" ({split} split)"
+        ref_label = next(r.label for r in rows if r.agent == reference)
+        header = ["Method", *mark_cols, "Seeds", "SR (ALL) [95% CI]", "SR per seed", "SPL (ALL) [95% CI]",
+                  "SR (L_opt>=5)", "SPL (L_opt>=5)", "SoftSPL", "DTS (steps)", f"SR - {ref_label} [95% CI], p",
                   "SR greedy", "Val acc", "Paper SR / SPL"]
         lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         data[name] = {}
         warnings = []
+        ref_files = scored_files(out, reference, seeds, split)
         for row in rows:
-            agg = row_result(out, row.agent, seeds)
+            agg = row_result(out, row.agent, seeds, resamples, split)
+            if agg is not None and row.agent != reference and ref_files and "intervals" in agg:
+                try:
+                    agg["vs_reference"] = {"reference": reference,
+                                           **paired_with(ref_files, scored_files(out, row.agent, seeds, split), resamples)}
+                except CrgnavError as exc:  # the reference without records, or on other episodes
+                    agg["vs_reference_note"] = str(exc)
             data[name][row.label] = {"agent": row.agent, **(agg or {})}
             if agg and "recipe_warning" in agg:
                 warnings.append(f"Warning: row \"{row.label}\": {agg['recipe_warning']}.")
             if agg is None:
-                cells = ["0", "-", "-", "-", "-", "-", "-"]
+                cells = ["0", *["-"] * 10]
             else:
-                acc = _cell(agg["val_accuracy"], agg["val_accuracy_std"], False) if "val_accuracy" in agg else "-"
+                acc = (f"{agg['val_accuracy']:.3f}({agg['val_accuracy_std']:.3f})" if "val_accuracy" in agg else "-")
                 greedy = f"{100 * agg['sr_greedy']:.1f}" if "sr_greedy" in agg else "-"
-                cells = [str(agg["seeds"]), _cell(agg["sr"], agg["sr_std"], True), _cell(agg["spl"], agg["spl_std"], False),
-                         _cell(agg["sr_l5"], agg["sr_l5_std"], True), _cell(agg["spl_l5"], agg["spl_l5_std"], False),
-                         greedy, acc]
+                per_seed = agg.get("intervals", {}).get("sr", {}).get("per_seed")
+                cells = [str(agg["seeds"]), _interval_cell(agg, "sr", True),
+                         " / ".join(f"{100 * v:.1f}" for v in per_seed) if per_seed else "-",
+                         _interval_cell(agg, "spl", False), f"{100 * agg['sr_l5']:.1f}", f"{agg['spl_l5']:.3f}",
+                         f"{agg['soft_spl']:.3f}" if "soft_spl" in agg else "-",
+                         f"{agg['dts']:.2f}" if "dts" in agg else "-",
+                         _difference_cell(agg.get("vs_reference")), greedy, acc]
             lines.append("| " + " | ".join([row.label, *row.marks, *cells, row.paper]) + " |")
         if warnings:
             lines += ["", *warnings]
         parts.append("\n".join(lines))
     if "main" in names:
         parts.append(failure_table(out, seeds, TABLES["main"][2]))
-    text = "\n\n".join(parts) + ("\n\nTest split; SR in %, SPL in [0, 1]; mean (sample std) over every "
-                                 "sampled evaluation run of every seed (actions drawn from the policy, "
-                                 "seeded per run). SR greedy: argmax actions, mean over seeds. Val acc: the pre-training action accuracy on "
-                                 "the validation rooms (behaviour-cloning rows; the paper's: 0.971). Paper: its SR (%) / SPL on "
-                                 "AI2-THOR (ALL), every row after full A3C training (2M episodes unless noted).\n")
+    text = "\n\n".join(parts) + (
+        "\n\nTest split unless a table names another; SR in %, SPL and SoftSPL in [0, 1], DTS (distance to success at the episode's end) "
+        "in optimal actions. Mean over training seeds and episodes (each seed's sampled evaluation runs averaged "
+        "per episode) with the 95 % hierarchical bootstrap interval (training seeds, test rooms, episodes within "
+        f"rooms; {resamples:,} resamples); a row scored without per-episode records has its mean alone. "
+        "SR per seed: each seed's mean. SR - reference: the paired difference from the table's reference row on "
+        "the same episodes (toolkit compare), its interval and p-value. SR greedy: argmax actions, mean over "
+        "seeds. Val acc: the pre-training action accuracy on the validation rooms (behaviour-cloning rows; the "
+        "paper's: 0.971), mean (sample std) over seeds. Paper: its SR (%) / SPL on AI2-THOR (ALL), every row "
+        "after full A3C training (2M episodes unless noted).\n")
     with atomic_path(out / "tables.md") as tmp:
         tmp.write_text(text)
     write_json(out / "tables.json", data)
@@ -406,6 +509,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tables", nargs="+", default=list(TABLES), choices=list(TABLES))
     p.add_argument("--budget", default="cpu", choices=list(BUDGETS))
     p.add_argument("--workers", type=int, default=2, help="A3C worker processes")
+    p.add_argument("--resamples", type=int, default=10_000, help="bootstrap resamples of the final tables")
     p.add_argument("--tables-only", action="store_true", help="only rewrite tables.md from finished runs")
     args = p.parse_args(argv)
     return report_errors(f"experiments/{Path(__file__).name}", lambda: run(args),
@@ -422,9 +526,9 @@ def run(args: argparse.Namespace) -> int:
         for name in args.tables:
             for seed in args.seeds:
                 for row in TABLES[name][2]:
-                    campaign.evaluate(seed, row.agent)
+                    campaign.evaluate(seed, row.agent, split=SPLITS.get(name, "test"))
                     write_tables(args.out, all_seeds, list(TABLES))
-    print(write_tables(args.out, all_seeds, list(TABLES)))
+    print(write_tables(args.out, all_seeds, list(TABLES), args.resamples))
     if args.tables_only:
         return 0
     wall = (time.perf_counter() - started) / 60

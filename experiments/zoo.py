@@ -36,7 +36,15 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_tables import BUDGETS, FINETUNE, PRETRAIN, Campaign, eval_path  # noqa: E402
+from paper_tables import (  # noqa: E402
+    BUDGETS,
+    FINETUNE,
+    PRETRAIN,
+    Campaign,
+    eval_path,
+    scored_files,
+    seed_intervals,
+)
 
 from toolkit.errors import CrgnavError, report_errors  # noqa: E402
 from toolkit.io import atomic_path, write_json  # noqa: E402
@@ -146,23 +154,14 @@ def training_cost(out: Path, seed: int, agent: str) -> dict:
 def method_result(out: Path, seeds: list[int], agent: str, resamples: int) -> dict | None:
     """Test-split metrics of ``agent`` over the seeds that have a score: means over seeds and
     episodes with 95 % intervals (hierarchical bootstrap), the seeds' SRs, failures, costs."""
-    from toolkit.compare import load_groups
-    from toolkit.stats import bootstrap_mean
-
-    files = [eval_path(out, s, agent) for s in seeds if eval_path(out, s, agent).exists()]
+    files = scored_files(out, agent, seeds)
     if not files:
         return None
     scored = [s for s in seeds if eval_path(out, s, agent).exists()]
-    paired = load_groups([",".join(map(str, files))], min_groups=1)
-    group = paired.groups[0]
-    res: dict = {"agent": agent, "seeds": scored, "files": [str(f) for f in files]}
-    for metric in ("sr", "spl"):
-        values = group.values(metric)  # (S, E)
-        iv = bootstrap_mean(values, paired.rooms, resamples=resamples, seed=0)
-        res[metric] = {"mean": iv.mean, "low": iv.low, "high": iv.high, "per_seed": values.mean(1).tolist()}
-        l5 = group.files[0].l_opt[group.order[0]] >= 5
-        res[f"{metric}_l5"] = float(values[:, l5].mean())
+    res: dict = {"agent": agent, "seeds": scored, "files": [str(f) for f in files], **seed_intervals(files, resamples)}
     data = [json.loads(f.read_text()) for f in files]
+    for metric in ("sr_l5", "spl_l5"):  # every seed plays the same episodes: the mean of the seeds' means
+        res[metric] = float(np.mean([d["overall"][metric] for d in data]))
     res["failures"] = {k: float(np.mean([d["failures"][k] for d in data])) for k in ("done_not_goal", "timeout")}
     costs = [c for s in scored if (c := training_cost(out, s, agent))]
     for key in ("minutes", "a3c_steps_per_s", "parameters"):

@@ -39,11 +39,56 @@ def test_tables_average_over_the_seeds_that_finished(tmp_path):
     assert data["main"]["Random"]["seeds"] == 1 and "val_accuracy" not in data["main"]["Random"]
     assert data["seq_len"]["L = 8"] == {"agent": "bc:L8"}  # not run: no numbers
     assert full["sr_greedy"] == pytest.approx(0.1) and "sr_greedy" not in data["main"]["Random"]
-    assert "| L = 4 | 2 | 30.0(14.1) | 0.150(0.071) | 15.0(7.1) | 0.075(0.035) | 10.0 | 0.600(0.141) | 80.0 / 0.456 |" in text
-    assert "| L = 8 | 0 | - | - | - | - | - | - | 78.0 / 0.451 |" in text  # not run: the paper's number only
+    # files without per-episode records: the means alone, no interval, no paired difference
+    assert "intervals" not in full and "no per-episode records" in full["interval_note"]
+    assert "| L = 4 | 2 | 30.0 | - | 0.150 | 15.0 | 0.075 | - | - | - | 10.0 | 0.600(0.141) | 80.0 / 0.456 |" in text
+    assert "| L = 8 | 0 |" + " - |" * 10 + " 78.0 / 0.451 |" in text  # not run: the paper's number only
     assert "| Random | 5.0 | 90.0 | 50.0 | 5.0 | 0.0 | - |" in text  # how the main rows' episodes ended
     # the components table carries the check marks of the paper's Table 3
     assert "| full CRG-TSR | ✓ | ✓ | ✓ | ✓ | 2 |" in text
+
+
+def _evaluated(out: Path, seed: int, agent: str, dataset_path, dataset, spec: str) -> None:
+    """A real ``toolkit evaluate --json`` file of ``spec`` (random or expert) on the test split,
+    filed as ``agent``'s score of ``seed``."""
+    from toolkit.agents import load_agent
+    from toolkit.evaluate import evaluate_agent, json_payload
+    from toolkit.io import write_json
+
+    res = evaluate_agent(dataset, "test", load_agent(spec, dataset, seed), runs=1, seed=seed, resamples=0)
+    path = paper_tables.eval_path(out, seed, agent)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, json_payload(res, agent=spec, dataset_path=dataset_path, dataset=dataset, split="test",
+                                  seed=seed))
+
+
+def test_rows_carry_intervals_and_the_paired_difference_from_the_reference(synthetic_dataset, synthetic, tmp_path):
+    for seed in (0, 1):  # the reference (L = 4) plays as the expert, L = 8 as the random agent
+        _evaluated(tmp_path, seed, "bc:full", synthetic_dataset, synthetic, "expert")
+        _evaluated(tmp_path, seed, "bc:L8", synthetic_dataset, synthetic, "random")
+    text = paper_tables.write_tables(tmp_path, [0, 1], ["seq_len"], resamples=300)
+    data = json.loads((tmp_path / "tables.json").read_text())["seq_len"]
+    full, l8 = data["L = 4"], data["L = 8"]
+    assert full["intervals"]["sr"] == {"mean": 1.0, "low": 1.0, "high": 1.0, "per_seed": [1.0, 1.0]}
+    sr = l8["intervals"]["sr"]
+    assert sr["low"] <= sr["mean"] <= sr["high"] < 1.0 and len(sr["per_seed"]) == 2
+    diff = l8["vs_reference"]["sr"]
+    assert l8["vs_reference"]["reference"] == "bc:full" and "vs_reference" not in full
+    assert diff["difference"] == pytest.approx(sr["mean"] - 1.0) and diff["low"] <= diff["difference"] <= diff["high"] < 0
+    assert diff["p_value"] < 0.05 and 0 <= l8["soft_spl"] <= 1 and l8["dts"] > 0 == full["dts"]
+    assert "| L = 4 | 2 | 100.0 [100.0, 100.0] | 100.0 / 100.0 |" in text
+    assert f"{100 * diff['difference']:+.1f} [{100 * diff['low']:+.1f}, {100 * diff['high']:+.1f}], p" in text
+    assert "| L = 1 | 0 |" in text and "SR - L = 4 [95% CI], p" in text
+
+
+def test_the_switches_table_reads_the_val_split_only(synthetic_dataset, synthetic, tmp_path):
+    _evaluated(tmp_path, 0, "bc:full", synthetic_dataset, synthetic, "expert")  # a test score: not this table's
+    text = paper_tables.write_tables(tmp_path, [0], ["switches"], resamples=100)
+    assert "(behaviour-cloning agents) (val split)" in text and "| the recipe" in text
+    assert json.loads((tmp_path / "tables.json").read_text())["switches"]["without the goal head"] == {
+        "agent": "bc:no-goal-head"}
+    assert "| 0 |" in text.split("| the recipe")[1].splitlines()[0]  # no val score yet: nothing shown
+    assert paper_tables.eval_path(tmp_path, 0, "bc:full", split="val").name == "bc-full-val.json"
 
 
 def test_a_row_carries_its_seeds_recipe_hashes_and_warns_when_they_differ(tmp_path):
@@ -68,8 +113,10 @@ def test_a_tiny_campaign_runs_a_table_and_skips_it_when_rerun(smoke_dataset, tmp
             "--tables", "graph", "--budget", "tiny"]
     assert paper_tables.main(argv) == 0
     data = json.loads((tmp_path / "tables.json").read_text())
-    for row in data["graph"].values():
+    for label, row in data["graph"].items():
         assert row["seeds"] == 1 and 0.0 <= row["sr"] <= 1.0 and 0.0 <= row["val_accuracy"] <= 1.0
+        assert row["intervals"]["sr"]["low"] <= row["sr"] <= row["intervals"]["sr"]["high"]
+        assert ("vs_reference" in row) == (label != "CRG (learned E1, E2)")  # every row against the learned CRG
     assert (tmp_path / "seed0" / "pretrain" / "graph-recurrent" / "best.pt").exists()
     log = [json.loads(line) for line in (tmp_path / "campaign.jsonl").read_text().splitlines()]
     stages = {entry["stage"] for entry in log if "stage" in entry}  # wall time kept stage by stage
