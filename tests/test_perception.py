@@ -152,8 +152,9 @@ def test_realistic_preset_is_ithor_rooms_with_learned_perception():
         da, db = a.to_dict(), b.to_dict()
         return {k for k in set(da) | set(db) if da.get(k) != db.get(k)}
 
-    # the room sizes and the perception, nothing else: the same splits, images and evaluation size
-    assert differ(realistic, standard) == {"preset", "size_scale", "room_scales", "perception"}
+    # the room sizes and the perception, nothing else: the same train and val splits and images;
+    # standard alone has the 10 test rooms per type of its measured evaluation size
+    assert differ(realistic, standard) == {"preset", "size_scale", "room_scales", "perception", "test_scenes"}
     assert differ(realistic, ithor) == {"preset", "perception"}
     assert realistic.perception == "learned" and realistic.scene_scale("bathroom") == ithor.scene_scale("bathroom")
 

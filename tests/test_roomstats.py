@@ -154,7 +154,7 @@ def test_room_scales_leave_other_presets_alone():
     assert standard.scene_scale("bedroom") == standard.size_scale == 0.8
     assert ithor.to_dict()["room_scales"] == {"bathroom": 0.95, "bedroom": 0.8}
     assert (ithor.scene_scale("kitchen"), ithor.scene_scale("bedroom")) == (0.9, 0.8)
-    assert ithor.scenes_per_split() == standard.scenes_per_split() and ithor.image_size == 128
+    assert ithor.scenes_per_split() == {**standard.scenes_per_split(), "test": 2} and ithor.image_size == 128
     assert ithor.fingerprint() != replace(ithor, room_scales=()).fingerprint()
     back = config_from_json(json.dumps(ithor.to_dict()))  # as merge and resume read a file's
     assert back == ithor and back.recipe_fingerprint() == ithor.recipe_fingerprint()
