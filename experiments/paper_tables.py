@@ -470,7 +470,8 @@ def write_tables(out: Path, seeds: list[int], names: list[str], resamples: int =
             if agg is None:
                 cells = ["0", *["-"] * 10]
             else:
-                acc = (f"{agg['val_accuracy']:.3f}({agg['val_accuracy_std']:.3f})" if "val_accuracy" in agg else "-")
+                acc = "-" if "val_accuracy" not in agg else f"{agg['val_accuracy']:.3f}" + (
+                    f"({agg['val_accuracy_std']:.3f})" if agg["seeds"] > 1 else "")  # one seed: no spread
                 greedy = f"{100 * agg['sr_greedy']:.1f}" if "sr_greedy" in agg else "-"
                 per_seed = agg.get("intervals", {}).get("sr", {}).get("per_seed")
                 cells = [str(agg["seeds"]), _interval_cell(agg, "sr", True),
