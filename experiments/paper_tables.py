@@ -355,8 +355,12 @@ def row_result(out: Path, agent: str, seeds: list[int], resamples: int = PROGRES
     records); ``sr_greedy``, the mean greedy SR over the seeds that have one."""
     runs, accs, greedy, recipes, extra = [], [], [], [], []
     kind, _, job = agent.partition(":")
-    files = scored_files(out, agent, seeds, split)
-    for path in files:
+    files = []
+    for seed in seeds:
+        path = eval_path(out, seed, agent, split=split)
+        if not path.exists():
+            continue
+        files.append(path)
         data = json.loads(path.read_text())
         recipes.append((data.get("provenance") or {}).get("recipe_hash"))
         extra.append(data["overall"])
@@ -364,7 +368,6 @@ def row_result(out: Path, agent: str, seeds: list[int], resamples: int = PROGRES
             runs.append({"overall": run | {"episodes": data["overall"]["episodes"],
                                            "episodes_l5": data["overall"]["episodes_l5"]},
                          "per_room_type": {}})
-        seed = int(path.parent.parent.name[4:])
         greedy_path = eval_path(out, seed, agent, "greedy", split)
         if greedy_path.exists():
             greedy.append(json.loads(greedy_path.read_text())["overall"]["sr"])
