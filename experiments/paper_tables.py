@@ -31,12 +31,18 @@ says over how many seeds it was averaged). Each row of ``tables.json`` carries
 ``recipe_hashes``, the recipe hashes its seeds' agents record (toolkit/provenance.py: one,
 when the seeds are one recipe's); a row whose seeds come from several, or record one only in
 part, gets a ``recipe_warning``, also printed under its table.
+
+``--archive DIR`` copies the small files that hold the findings (every score with its
+per-episode records, each training run's ``results.json``, the stage log and the tables) to
+DIR after every job, in OUT's layout: OUT holds checkpoints and is git-ignored, DIR is meant
+to be committed, and ``--tables-only --out DIR`` rewrites the tables from it alone.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -505,6 +511,27 @@ def write_tables(out: Path, seeds: list[int], names: list[str], resamples: int =
     return text
 
 
+# the files --archive copies: OUT-relative patterns (no checkpoint, no history)
+ARCHIVED = ("campaign.jsonl", "tables.md", "tables.json", "seed*/eval/*.json", "seed*/pretrain/*/results.json",
+            "seed*/finetune/*/results.json")
+
+
+def archive(out: Path, dest: Path) -> int:
+    """Copy the files of :data:`ARCHIVED` from ``out`` to ``dest`` (same relative paths), each
+    written atomically and only when new or changed; returns how many were copied."""
+    copied = 0
+    for pattern in ARCHIVED:
+        for src in sorted(out.glob(pattern)):
+            target = dest / src.relative_to(out)
+            if target.exists() and target.read_bytes() == src.read_bytes():
+                continue
+            target.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(target) as tmp:
+                shutil.copyfile(src, tmp)
+            copied += 1
+    return copied
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dataset", type=Path, default=Path("datasets/build/standard.h5"))
@@ -515,14 +542,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="A3C worker processes")
     p.add_argument("--resamples", type=int, default=10_000, help="bootstrap resamples of the final tables")
     p.add_argument("--tables-only", action="store_true", help="only rewrite tables.md from finished runs")
+    p.add_argument("--archive", type=Path, default=None,
+                   help="after every job, copy the scores, training summaries, stage log and tables here "
+                        "(a folder to commit; --tables-only --out DIR reads it back)")
     args = p.parse_args(argv)
     return report_errors(f"experiments/{Path(__file__).name}", lambda: run(args),
                          interrupted="interrupted: finished stages are kept; rerun the same command to continue")
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.dataset.exists():
+    if not args.tables_only and not args.dataset.exists():  # the tables alone need only the scores
         raise CrgnavError(f"dataset {args.dataset} not found (toolkit build-dataset --preset standard)")
+    if args.archive is not None and args.archive.resolve() == args.out.resolve():
+        raise CrgnavError(f"--archive {args.archive} is --out itself: name a separate folder")
     campaign = Campaign(args.dataset, args.out, BUDGETS[args.budget], args.workers)
     started = time.perf_counter()
     all_seeds = sorted({int(p.name[4:]) for p in args.out.glob("seed*") if p.name[4:].isdigit()} | set(args.seeds))
@@ -532,13 +564,16 @@ def run(args: argparse.Namespace) -> int:
                 for row in TABLES[name][2]:
                     campaign.evaluate(seed, row.agent, split=SPLITS.get(name, "test"))
                     write_tables(args.out, all_seeds, list(TABLES))
+                    if args.archive is not None:
+                        archive(args.out, args.archive)
     print(write_tables(args.out, all_seeds, list(TABLES), args.resamples))
-    if args.tables_only:
-        return 0
     wall = (time.perf_counter() - started) / 60
-    # the whole run, after its stages' lines
-    append_jsonl(args.out / "campaign.jsonl", {"argv": sys.argv[1:], "minutes": round(wall, 2)})
-    print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
+    if not args.tables_only:  # the whole run, after its stages' lines
+        append_jsonl(args.out / "campaign.jsonl", {"argv": sys.argv[1:], "minutes": round(wall, 2)})
+    if args.archive is not None:
+        archive(args.out, args.archive)
+    if not args.tables_only:
+        print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
     return 0
 
 

@@ -109,21 +109,33 @@ def test_a_row_carries_its_seeds_recipe_hashes_and_warns_when_they_differ(tmp_pa
 
 
 def test_a_tiny_campaign_runs_a_table_and_skips_it_when_rerun(smoke_dataset, tmp_path, capsys):
-    argv = ["--dataset", str(smoke_dataset), "--out", str(tmp_path), "--seeds", "0",
-            "--tables", "graph", "--budget", "tiny"]
+    out, kept = tmp_path / "runs", tmp_path / "kept"
+    argv = ["--dataset", str(smoke_dataset), "--out", str(out), "--seeds", "0",
+            "--tables", "graph", "--budget", "tiny", "--archive", str(kept)]
     assert paper_tables.main(argv) == 0
-    data = json.loads((tmp_path / "tables.json").read_text())
+    data = json.loads((out / "tables.json").read_text())
     for label, row in data["graph"].items():
         assert row["seeds"] == 1 and 0.0 <= row["sr"] <= 1.0 and 0.0 <= row["val_accuracy"] <= 1.0
         assert row["intervals"]["sr"]["low"] <= row["sr"] <= row["intervals"]["sr"]["high"]
         assert ("vs_reference" in row) == (label != "CRG (learned E1, E2)")  # every row against the learned CRG
-    assert (tmp_path / "seed0" / "pretrain" / "graph-recurrent" / "best.pt").exists()
-    log = [json.loads(line) for line in (tmp_path / "campaign.jsonl").read_text().splitlines()]
+    assert (out / "seed0" / "pretrain" / "graph-recurrent" / "best.pt").exists()
+    log = [json.loads(line) for line in (out / "campaign.jsonl").read_text().splitlines()]
     stages = {entry["stage"] for entry in log if "stage" in entry}  # wall time kept stage by stage
     assert "pretrain graph-recurrent seed 0" in stages and "evaluate bc:full seed 0" in stages
     capsys.readouterr()
     assert paper_tables.main(argv) == 0  # everything finished: nothing is trained again
     assert "== pretrain" not in capsys.readouterr().out
+    # the archive: the scores, training summaries and stage log, no checkpoint; the tables come
+    # back from it alone, without the dataset
+    assert (kept / "campaign.jsonl").read_bytes() == (out / "campaign.jsonl").read_bytes()
+    assert (kept / "seed0" / "eval" / "bc-graph-recurrent.json").exists()
+    assert (kept / "seed0" / "pretrain" / "graph-recurrent" / "results.json").exists()
+    assert not list(kept.rglob("*.pt"))
+    assert paper_tables.main(["--dataset", str(tmp_path / "gone.h5"), "--out", str(kept), "--tables-only"]) == 0
+    again = json.loads((kept / "tables.json").read_text())["graph"]
+    assert {k: (r["sr"], r["intervals"], r["val_accuracy"]) for k, r in again.items()} == {
+        k: (r["sr"], r["intervals"], r["val_accuracy"]) for k, r in data["graph"].items()}
+    assert paper_tables.main(argv[:-1] + [str(out)]) == 2  # the archive may not be --out itself
 
 
 def test_a_missing_dataset_is_one_line_and_status_2(tmp_path, capsys):
