@@ -570,10 +570,9 @@ def run(args: argparse.Namespace) -> int:
     wall = (time.perf_counter() - started) / 60
     if not args.tables_only:  # the whole run, after its stages' lines
         append_jsonl(args.out / "campaign.jsonl", {"argv": sys.argv[1:], "minutes": round(wall, 2)})
+        print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
     if args.archive is not None:
         archive(args.out, args.archive)
-    if not args.tables_only:
-        print(f"\nfinished in {wall:.1f} min; {args.out / 'tables.md'}")
     return 0
 
 
