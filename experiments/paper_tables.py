@@ -32,6 +32,9 @@ says over how many seeds it was averaged). Each row of ``tables.json`` carries
 when the seeds are one recipe's); a row whose seeds come from several, or record one only in
 part, gets a ``recipe_warning``, also printed under its table.
 
+``--rows AGENT ...`` trains and scores only those rows of ``--tables`` (``bc:full``,
+``a3c:scratch``, ...), to spend a budget on the rows a table still lacks.
+
 ``--archive DIR`` copies the small files that hold the findings (every score with its
 per-episode records, each training run's ``results.json``, the stage log and the tables) to
 DIR after every job, in OUT's layout: OUT holds checkpoints and is git-ignored, DIR is meant
@@ -542,6 +545,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="A3C worker processes")
     p.add_argument("--resamples", type=int, default=10_000, help="bootstrap resamples of the final tables")
     p.add_argument("--tables-only", action="store_true", help="only rewrite tables.md from finished runs")
+    p.add_argument("--rows", nargs="+", default=None, metavar="AGENT",
+                   help="train and score only these rows of --tables, by agent (bc:full, a3c:scratch, ...); "
+                        "the tables are still written from everything that has finished")
     p.add_argument("--archive", type=Path, default=None,
                    help="after every job, copy the scores, training summaries, stage log and tables here "
                         "(a folder to commit; --tables-only --out DIR reads it back)")
@@ -555,6 +561,11 @@ def run(args: argparse.Namespace) -> int:
         raise CrgnavError(f"dataset {args.dataset} not found (toolkit build-dataset --preset standard)")
     if args.archive is not None and args.archive.resolve() == args.out.resolve():
         raise CrgnavError(f"--archive {args.archive} is --out itself: name a separate folder")
+    agents = {row.agent for name in args.tables for row in TABLES[name][2]}
+    unknown = sorted(set(args.rows or ()) - agents)
+    if unknown:
+        raise CrgnavError(f"--rows {' '.join(unknown)}: not a row of --tables {' '.join(args.tables)} "
+                          f"(their rows: {', '.join(sorted(agents))})")
     campaign = Campaign(args.dataset, args.out, BUDGETS[args.budget], args.workers)
     started = time.perf_counter()
     all_seeds = sorted({int(p.name[4:]) for p in args.out.glob("seed*") if p.name[4:].isdigit()} | set(args.seeds))
@@ -562,6 +573,8 @@ def run(args: argparse.Namespace) -> int:
         for name in args.tables:
             for seed in args.seeds:
                 for row in TABLES[name][2]:
+                    if args.rows is not None and row.agent not in args.rows:
+                        continue
                     campaign.evaluate(seed, row.agent, split=SPLITS.get(name, "test"))
                     write_tables(args.out, all_seeds, list(TABLES))
                     if args.archive is not None:

@@ -138,6 +138,19 @@ def test_a_tiny_campaign_runs_a_table_and_skips_it_when_rerun(smoke_dataset, tmp
     assert paper_tables.main(argv[:-1] + [str(out)]) == 2  # the archive may not be --out itself
 
 
+def test_rows_limits_the_run_to_the_named_agents_and_refuses_a_foreign_one(smoke_dataset, tmp_path, capsys):
+    out = tmp_path / "runs"
+    argv = ["--dataset", str(smoke_dataset), "--out", str(out), "--seeds", "0", "--tables", "main",
+            "--budget", "tiny"]
+    assert paper_tables.main(argv + ["--rows", "random"]) == 0
+    assert [p.name for p in (out / "seed0" / "eval").iterdir()] == ["random.json"]  # nothing else scored
+    assert not (out / "seed0" / "pretrain").exists() and not (out / "seed0" / "finetune").exists()
+    capsys.readouterr()
+    assert paper_tables.main(argv + ["--rows", "bc:graph-distance"]) == 2  # a row of another table
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bc:graph-distance" in err[0] and "not a row of --tables main" in err[0]
+
+
 def test_a_missing_dataset_is_one_line_and_status_2(tmp_path, capsys):
     assert paper_tables.main(["--dataset", str(tmp_path / "nope.h5"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
